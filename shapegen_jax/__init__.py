@@ -1,0 +1,1 @@
+"""shapegen_jax."""

@@ -1,0 +1,19 @@
+"""Typed errors. Every bad input ends in one of these, with one line that names the
+file or field and what is wrong, never a traceback from deep inside a dependency."""
+
+
+class ShapeGenError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+
+class MeshLoadError(ShapeGenError, ValueError):
+    """A mesh file (or directory of part meshes) cannot be used: missing, empty, not a
+    mesh, non-finite vertices, degenerate, or too small to sample."""
+
+
+class ConfigError(ShapeGenError, ValueError):
+    """A flag or config field has a value that cannot work."""
+
+
+class CheckpointError(ShapeGenError):
+    """A checkpoint or library directory is missing, corrupt or of the wrong kind."""

@@ -1,0 +1,99 @@
+"""Orbax checkpoints of stacked training state, with resume.
+
+A training run writes `{params, opt_state}` pytrees under one directory, every N steps,
+together with a fingerprint of everything that determines the run (config, data, keys).
+Restarting with the same fingerprint continues from the latest step; a different
+fingerprint is refused, because silently mixing two runs would give a wrong result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from shapegen_jax.errors import CheckpointError
+
+_FINGERPRINT_FILE = "fingerprint.json"
+
+
+def fingerprint(*parts: Any) -> str:
+    """A short hash of JSON-able parts and numpy arrays (by their bytes)."""
+    digest = hashlib.sha256()
+    for part in parts:
+        if isinstance(part, (np.ndarray, jax.Array)):
+            array = np.asarray(part)
+            digest.update(str((array.shape, array.dtype)).encode())
+            digest.update(np.ascontiguousarray(array).tobytes())
+        else:
+            digest.update(json.dumps(part, sort_keys=True, default=str).encode())
+    return digest.hexdigest()[:16]
+
+
+class TrainingCheckpointer:
+    """Saves and restores a training state pytree every `every` steps.
+
+    Usage:
+        ckpt = TrainingCheckpointer(directory, run_fingerprint, every=500)
+        start, state = ckpt.restore_or(state)     # (0, state) on a fresh run
+        ... ckpt.maybe_save(step, state) ...
+        ckpt.close()
+    """
+
+    def __init__(self, directory: Path | str | None, run_fingerprint: str, every: int,
+                 max_to_keep: int = 2):
+        self.directory = Path(directory).resolve() if directory else None
+        self.every = every
+        self._manager = None
+        if self.directory is None or every <= 0:
+            return
+        self.directory.mkdir(parents=True, exist_ok=True)
+        stamp = self.directory / _FINGERPRINT_FILE
+        if stamp.exists():
+            try:
+                found = json.loads(stamp.read_text())["fingerprint"]
+            except (json.JSONDecodeError, KeyError) as error:
+                raise CheckpointError(f"{stamp}: unreadable fingerprint ({error})") from None
+            if found != run_fingerprint:
+                raise CheckpointError(
+                    f"{self.directory}: holds a checkpoint of a different run (fingerprint "
+                    f"{found}, this run {run_fingerprint}); delete it or pick another directory")
+        else:
+            stamp.write_text(json.dumps({"fingerprint": run_fingerprint}) + "\n")
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep,
+                                               enable_async_checkpointing=False)
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def restore_or(self, state: Any) -> tuple[int, Any]:
+        """The latest saved (step, state), or (0, state) if nothing was saved."""
+        if self._manager is None:
+            return 0, state
+        step = self._manager.latest_step()
+        if step is None:
+            return 0, state
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
+        try:
+            restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        except Exception as error:  # orbax raises many types; name the directory instead.
+            raise CheckpointError(f"{self.directory}: checkpoint at step {step} is corrupt "
+                                  f"({type(error).__name__}: {str(error)[:200]})") from None
+        return int(step), restored
+
+    def maybe_save(self, step: int, state: Any, force: bool = False) -> None:
+        """Saves `state` as step `step` when it is a multiple of `every` (or forced)."""
+        if self._manager is None:
+            return
+        if force or step % self.every == 0:
+            if self._manager.latest_step() == step:
+                return
+            self._manager.save(step, args=ocp.args.StandardSave(state), force=True)
+            self._manager.wait_until_finished()
+
+    def close(self) -> None:
+        if self._manager is not None:
+            self._manager.close()
