@@ -119,3 +119,31 @@ def save_json(data: dict[str, Any], path: Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def _replace_path(config, dotted: str, value):
+    """A copy of nested dataclass `config` with field `a.b.c` set to value."""
+    head, _, rest = dotted.partition(".")
+    if rest:
+        return dataclasses.replace(config, **{head: _replace_path(getattr(config, head), rest,
+                                                                  value)})
+    return dataclasses.replace(config, **{head: value})
+
+
+def define_experiment_flags(cls, flag_values: flags.FlagValues = flags.FLAGS) -> None:
+    """Flags of an experiment: every field of its config, plus --quick."""
+    define_flags(cls, flag_values=flag_values)
+    flags.DEFINE_boolean("quick", False, "tiny settings that finish in under a minute "
+                         "(used by the tests); flags given explicitly still win",
+                         flag_values=flag_values)
+
+
+def config_from_flags(cls, quick: dict[str, Any], flag_values: flags.FlagValues = flags.FLAGS):
+    """The experiment's config from its flags. With --quick, the `quick` overrides
+    (dotted field paths, e.g. "fit.steps") replace every value not given explicitly."""
+    config = from_flags(cls, flag_values)
+    if flag_values["quick"].value:
+        for dotted, value in quick.items():
+            if not flag_values[dotted.replace(".", "_")].present:
+                config = _replace_path(config, dotted, value)
+    return config

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# The test command of the README: sets up (if needed) and runs the whole suite.
+# pytest's exit code 5 (no tests collected) is turned into a failure.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+bash launch/setup.sh || exit 1
+.venv/bin/python -m pytest -q tests "$@"
+rc=$?
+if [ "$rc" -eq 5 ]; then
+  echo "no tests were collected: failing" >&2
+  exit 1
+fi
+exit "$rc"

@@ -1,0 +1,24 @@
+"""Entry-point plumbing shared by the experiment scripts."""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+from absl import app
+
+from shapegen_jax.errors import ShapeGenError
+
+
+def run(main: Callable[[list[str]], None]) -> None:
+    """absl's app.run, but a ShapeGenError ends the program with its one line on stderr
+    and exit code 1, not a traceback: bad input is the user's to fix, not a crash."""
+
+    def guarded(argv):
+        try:
+            return main(argv)
+        except ShapeGenError as error:
+            print(f"{type(error).__name__}: {error}", file=sys.stderr)
+            sys.exit(1)
+
+    app.run(guarded)

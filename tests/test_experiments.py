@@ -1,0 +1,53 @@
+"""Every experiment script runs end to end with --quick and writes what it promises."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_MESHES = ROOT / ".." / "shared" / "meshes"
+
+
+def run_script(name: str, *args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / name), *args],
+                            cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def test_fit_sdfs_quick(tmp_path):
+    run_script("fit_sdfs.py", "--quick", f"--out_dir={tmp_path}", "--seed=1")
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("chamfer_l1_mm_mean", "chamfer_l1_mm_max", "sdf_mae_mm_mean",
+                "normal_consistency_mean", "seconds_per_shape", "vmapped_vs_loop_speedup",
+                "num_shapes", "device"):
+        assert key in metrics
+    assert metrics["num_shapes"] == 2
+    # Even a 40-step fit finds a surface of the right size: a lost fit is centimetres off.
+    assert 0 < metrics["chamfer_l1_mm_mean"] < 10
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["seed"] == 1 and config["fit"]["steps"] == 40
+    assert (tmp_path / "reconstructions.png").stat().st_size > 10000
+
+
+@pytest.mark.skipif(not SHARED_MESHES.exists(), reason="shared meshes not present")
+def test_fit_sdfs_quick_on_real_meshes(tmp_path):
+    run_script("fit_sdfs.py", "--quick", f"--out_dir={tmp_path}",
+               f"--mesh_dir={SHARED_MESHES / 'mug'}", "--up_axis=y", "--front_axis=-z",
+               "--loop_baseline=false")
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["num_shapes"] == 2
+    assert set(metrics["per_shape"]) == {"shapenet_1a97f3c83016abca21d0de04f408950f",
+                                         "shapenet_1c9f9e25c654cbca3c71bf3f4dd78475"}
+
+
+def test_bad_flag_value_gives_one_clear_line(tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / "fit_sdfs.py"),
+                             "--quick", f"--out_dir={tmp_path}", "--category=teapot"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert "unknown category 'teapot'" in result.stderr
+    assert "Traceback" not in result.stderr
