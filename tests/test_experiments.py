@@ -51,3 +51,30 @@ def test_bad_flag_value_gives_one_clear_line(tmp_path):
     assert result.returncode != 0
     assert "unknown category 'teapot'" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_train_library_quick(tmp_path):
+    library_dir = tmp_path / "lib"
+    run_script("train_library.py", "--quick", f"--out={library_dir}",
+               f"--out_dir={tmp_path / 'results'}")
+    metrics = json.loads((tmp_path / "results" / "metrics.json").read_text())
+    for key in ("seconds_total", "seconds_sdf", "seconds_warps", "seconds_per_warp", "warps"):
+        assert key in metrics
+    assert metrics["num_shapes"] == 3 and len(metrics["warps"]) == 2
+    manifest = json.loads((library_dir / "manifest.json").read_text())
+    assert manifest["category"] == "mug" and len(manifest["shapes"]) == 3
+    assert (tmp_path / "results" / "library.png").stat().st_size > 10000
+
+
+def test_train_library_bad_inputs(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for args, message in [((f"--mesh_dir={empty}",), "no mesh files"),
+                          ((f"--mesh_dir={SHARED_MESHES / 'mug'}", "--template=nope",
+                            "--up_axis=y"), "template 'nope' is not among")]:
+        result = subprocess.run([sys.executable, str(ROOT / "experiments" / "train_library.py"),
+                                 "--quick", f"--out={tmp_path / 'lib'}",
+                                 f"--out_dir={tmp_path / 'res'}", *args],
+                                cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert result.returncode != 0
+        assert message in result.stderr and "Traceback" not in result.stderr

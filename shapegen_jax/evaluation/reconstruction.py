@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import open3d as o3d
 import trimesh
-from scipy.spatial import cKDTree
 from skimage import measure
 
 from shapegen_jax.models.sdf import DOMAIN_PAD, SDFModelConfig
@@ -46,20 +46,35 @@ def extract_meshes(model_config: SDFModelConfig, params, resolution: int = 128,
     return meshes
 
 
+def _closest_on_surface(mesh: trimesh.Trimesh, points: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distance [N] from points [N, 3] to the triangles of `mesh`, and the index
+    [N] of the closest triangle."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    query = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+    closest = query["points"].numpy()
+    return np.linalg.norm(closest - points, axis=1), query["primitive_ids"].numpy()
+
+
 def chamfer_and_normals(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,
                         num_points: int = 50000, seed: int = 0) -> tuple[float, float]:
     """Symmetric Chamfer-L1 and normal consistency between two surfaces.
 
-    Chamfer-L1 = (mean_a d(a, B) + mean_b d(b, A)) / 2 over area-uniform surface samples,
-    in the meshes' own units. Normal consistency = mean |n_a . n_nearest_b| over both
+    Chamfer-L1 = (mean_a d(a, B) + mean_b d(b, A)) / 2, with a, b area-uniform samples
+    of each surface and d the exact distance to the OTHER SURFACE (not to its samples:
+    point-to-point distances have a floor of about half the sample spacing, ~0.3 mm for
+    a mug at 50k points, which would hide the error being measured). In the meshes'
+    units. Normal consistency = mean |n_a . n_b| at those closest points over both
     directions (1 is perfect; unsigned, so a flipped face is not punished twice).
     """
     pa, fa = trimesh.sample.sample_surface(mesh_a, num_points, seed=seed)
     pb, fb = trimesh.sample.sample_surface(mesh_b, num_points, seed=seed + 1)
-    na, nb = mesh_a.face_normals[fa], mesh_b.face_normals[fb]
-    dist_ab, idx_ab = cKDTree(pb).query(pa, workers=-1)
-    dist_ba, idx_ba = cKDTree(pa).query(pb, workers=-1)
+    dist_ab, tri_ab = _closest_on_surface(mesh_b, np.asarray(pa))
+    dist_ba, tri_ba = _closest_on_surface(mesh_a, np.asarray(pb))
     chamfer = 0.5 * (dist_ab.mean() + dist_ba.mean())
-    consistency = 0.5 * (np.abs(np.sum(na * nb[idx_ab], axis=1)).mean()
-                         + np.abs(np.sum(nb * na[idx_ba], axis=1)).mean())
+    na, nb = mesh_a.face_normals, mesh_b.face_normals
+    consistency = 0.5 * (np.abs(np.sum(na[fa] * nb[tri_ab], axis=1)).mean()
+                         + np.abs(np.sum(nb[fb] * na[tri_ba], axis=1)).mean())
     return float(chamfer), float(consistency)

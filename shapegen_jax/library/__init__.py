@@ -1,0 +1,6 @@
+"""The Shape Library: stacked SDFs and template warps, plug-in and composite warps."""
+
+from shapegen_jax.library.composite import RefineConfig
+from shapegen_jax.library.library import LibraryConfig, PluggedShape, ShapeLibrary
+
+__all__ = ["LibraryConfig", "PluggedShape", "RefineConfig", "ShapeLibrary"]

@@ -1,0 +1,124 @@
+"""Shape Library curation, the run behind `experiments/train_library.py`.
+
+    python experiments/train_library.py --category mug
+
+builds the default mug library (1 template and 5 shapes from the procedural family, as
+in the paper's Fig. "Shapes in Library"), writes it to libraries/<category>/, and writes
+metrics.json, config.json and a correspondence figure (points on the template coloured
+by position, and their images on every shape) to results/train_library_<category>/.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shapegen_jax.errors import ConfigError
+from shapegen_jax.library.library import LibraryConfig, ShapeLibrary
+from shapegen_jax.shapes.sdf_samples import sample_surface
+from shapegen_jax.shapes.sources import resolve_shapes
+from shapegen_jax.utils.config_flags import save_json, to_dict
+from shapegen_jax.visualization.figures import point_sets_figure
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainLibraryConfig:
+    """python experiments/train_library.py --category mug"""
+
+    category: str = "mug"  # category of the library.
+    num_shapes: int = 5  # library shapes besides the template.
+    first_seed: int = 0  # procedural shapes use seeds first_seed .. first_seed + num_shapes.
+    mesh_dir: str = ""  # build from these mesh files / part directories instead.
+    template: str = ""  # name of the template shape (file stem); "": the first one.
+    up_axis: str = "z"  # up axis of the files in mesh_dir ("y" for ShapeNet).
+    front_axis: str = ""  # axis of the files that becomes +x (handle/spout), "" to keep.
+    metric_size: float = 0.0  # largest extent of mesh_dir shapes in metres; 0: category's.
+    seed: int = 0  # run seed: network inits and batches.
+    library: LibraryConfig = LibraryConfig()
+    out: str = ""  # library directory; "": libraries/<category>.
+    out_dir: str = ""  # metrics, config and figure; "": results/train_library_<category>.
+    checkpoint_dir: str = ""  # orbax checkpoints of the fits (resumable); "": <out>.ckpt.
+    figure_points: int = 3000  # template points drawn in the correspondence figure.
+
+    def library_dir(self) -> Path:
+        return Path(self.out or f"libraries/{self.category}")
+
+    def results_dir(self) -> Path:
+        return Path(self.out_dir or f"results/train_library_{self.category}")
+
+
+# --quick: tiny settings for tests and smoke checks (explicit flags still win).
+QUICK = {
+    "num_shapes": 2,
+    "library.samples.grid_resolution": 32,
+    "library.samples.num_surface": 20000,
+    "library.sdf.steps": 40,
+    "library.sdf.batch_size": 1024,
+    "library.sdf.steps_per_call": 20,
+    "library.sdf.model.num_levels": 6,
+    "library.sdf.model.log2_table_size": 12,
+    "library.sdf.model.max_resolution": 64,
+    "library.sdf.model.hidden_dim": 32,
+    "library.warp.steps": 20,
+    "library.warp.batch_size": 512,
+    "library.warp.steps_per_call": 10,
+    "library.warp.model.hidden_size": 16,
+    "library.warp.model.steps": 4,
+    "figure_points": 500,
+}
+
+
+def run_train_library(config: TrainLibraryConfig, progress: bool = True) -> dict:
+    """Builds and saves the library; writes metrics.json, config.json and the figure."""
+    out_dir = config.results_dir()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_json(to_dict(config), out_dir / "config.json")
+    records = resolve_shapes(config.category, config.num_shapes + 1,
+                             first_seed=config.first_seed, mesh_dir=config.mesh_dir,
+                             up_axis=config.up_axis, front_axis=config.front_axis or None,
+                             metric_size=config.metric_size or None)
+    if config.mesh_dir and len(records) < 2:
+        raise ConfigError(f"{config.mesh_dir}: a library needs at least 2 shapes, found "
+                          f"{len(records)}")
+    template = config.template or 0
+    began = time.perf_counter()
+    checkpoint_dir = config.checkpoint_dir or str(config.library_dir()) + ".ckpt"
+    library = ShapeLibrary.build(records, template=template, config=config.library,
+                                 category=config.category, seed=config.seed,
+                                 checkpoint_dir=checkpoint_dir, progress=progress)
+    seconds_total = time.perf_counter() - began
+    path = library.save(config.library_dir())
+
+    figure = correspondence_figure(library, config.figure_points, out_dir / "library.png",
+                                   seed=config.seed)
+    num_warps = library.timings["num_warps"]
+    metrics = {
+        "category": library.category,
+        "num_shapes": library.num_shapes,
+        "template": library.names[0],
+        "seconds_total": seconds_total,
+        "seconds_sdf": library.timings["seconds_sdf"],
+        "seconds_warps": library.timings["seconds_warps"],
+        "seconds_per_warp": library.timings["seconds_warps"] / num_warps,
+        "warps": {name: {k: v for k, v in fit.items() if k.startswith("warp_final")}
+                  for name, fit in zip(library.names[1:], library.fit_metrics[1:])},
+        "library": str(path),
+        "figure": figure.name,
+    }
+    save_json(metrics, out_dir / "metrics.json")
+    return metrics
+
+
+def correspondence_figure(library: ShapeLibrary, num_points: int, path: Path,
+                          seed: int = 0) -> Path:
+    """Points on the template coloured by position, and their images on every shape."""
+    template = library.records[0]
+    points, _ = sample_surface(template.mesh, num_points, seed=seed, orient=False)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    colors = (points - lo) / np.maximum(hi - lo, 1e-9)
+    mapped = library.map_from_template(points, list(range(1, library.num_shapes)))
+    return point_sets_figure([points] + list(mapped), [colors] * library.num_shapes,
+                             [f"{library.names[0]} (template)"] + library.names[1:], path)
