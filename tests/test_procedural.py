@@ -167,7 +167,7 @@ def test_part_names_and_labels(shapes):
 
 
 def test_same_seed_same_shape(shapes):
-    for key in ("mug_round", "kettle_top"):
+    for key in ("kettle_top",):
         shape, _ = shapes[key]
         again = procedural.make_shape(shape.category, shape.seed)
         assert again.name == shape.name

@@ -34,9 +34,12 @@ DOMAIN_PAD = 0.05
 class SDFModelConfig:
     """Architecture of a neural SDF. Field comments say what each knob does."""
 
+    # CPU default, measured (K = 6, batch 8192, 2-core CPU): L = 8 levels of F = 4
+    # features cost 0.39 CPU-s per step against 0.67 for Instant-NGP's 16 x 2, for the
+    # same feature width: the gathers, not the feature loads, are what a CPU pays for.
     kind: str = "hash_grid"  # "hash_grid" (Instant-NGP) or "pe_mlp" (positional encoding).
-    num_levels: int = 16  # hash grid: resolution levels L.
-    features_per_level: int = 2  # hash grid: features F per level.
+    num_levels: int = 8  # hash grid: resolution levels L (Instant-NGP: 16).
+    features_per_level: int = 4  # hash grid: features F per level (Instant-NGP: 2).
     log2_table_size: int = 15  # hash grid: log2 of entries per level T.
     min_resolution: int = 16  # hash grid: coarsest resolution.
     max_resolution: int = 512  # hash grid: finest resolution.

@@ -33,7 +33,7 @@ class SDFFitConfig:
     """How neural SDFs are fitted to ground-truth samples."""
 
     model: SDFModelConfig = SDFModelConfig()
-    steps: int = 1500  # optimisation steps for every shape.
+    steps: int = 600  # optimisation steps for every shape.
     batch_size: int = 8192  # samples per shape per step.
     learning_rate: float = 1e-2  # peak Adam learning rate (hash tables like it high).
     warmup_steps: int = 50  # linear warm-up steps before the cosine decay.

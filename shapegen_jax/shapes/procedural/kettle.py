@@ -28,14 +28,14 @@ Parts and (u, v) coordinates (part order = PART_NAMES, as real part-segmented ke
   2 "lid": u along the lid profile, landmarks u = 0 centre of its buried underside,
      0.15 where the lip leaves the body top, 0.3 lip edge, 0.4 foot of the dome,
      0.7 foot of the knob stem, 0.8 neck of the knob ball, 1 knob top; v = azimuth / 2π.
-  3 "spout": u along the centreline from where it leaves the body (u = 0) to the tip
-     rim (u = 1), by arclength, on the outer surface; v = 0 on top (the in-plane normal
-     with +z component), v = 0.25 toward -y. The tip face and the bore are labelled
-     spout but have no (u, v).
+  3 "spout": u along the centreline from where it leaves the body (u = 0) to 1 mm
+     short of the rounded tip lip (u = 1), by arclength, on the outer surface; v = 0 on
+     top (the in-plane normal with +z component), v = 0.25 toward -y. The lip, the tip
+     face and the bore are labelled spout but have no (u, v).
 
 Keypoints (on the surface unless said):
   spout_orifice        centre of the tip opening: NOT on the surface
-  spout_tip_top        top of the spout, 2 mm behind the tip rim
+  spout_tip_top        top of the spout just behind the rounded tip lip (u = 1, v = 0)
   spout_base           top of the spout where it meets the body (fillet)
   spout_base_bottom    underside of the spout where it meets the body (fillet)
   handle_grasp         handle surface at mid-grip (u = 0.5) on its +y face: where the
@@ -121,7 +121,8 @@ def _flat_top_radius(params: dict) -> float:
 def sample_params(seed: int) -> dict:
     """Draws a kettle's params with numpy.random.default_rng(seed).
 
-    Ranges (metres unless said): body height 0.10–0.19; max radius / body height
+    Ranges (metres unless said): body height 0.11–0.19 with a side handle, 0.085–0.14
+    with a top handle (overall heights then ~15–25 cm); max radius / body height
     0.38–0.62 with a side handle, 0.5–0.72 with a top handle (widened until the arch's
     feet fit; at most 0.11 radius); body "cylinder" (top/bottom radius 0.95–1.05) |
     "cone" (0.5–0.75) | "flared" (1.08–1.2) | "bulbous" (0.6–0.9, belly 20–40 % of
@@ -136,14 +137,15 @@ def sample_params(seed: int) -> dict:
     corner exponent 2.5–4.5 or C arc with junction angle 98–112°, hole 25–45 mm; corners
     and hole adjusted by base.fit_loop_handle where the arc would bend tighter than
     1.3 × the handle thickness) |
-    "top" (arch 35–60 mm over the knob, exponent 2–3.5, feet between lid and
+    "top" (arch 35–55 mm over the knob, exponent 2–3.5, feet between lid and
     shoulder); handle section "round" | "elliptical" (width 1.15–1.6 × thickness) |
     "flat" (1.3–1.8 ×, exponent 3–4), in-plane semi-axis 6–11 mm (6–9 mm on top).
     """
     rng = np.random.default_rng(seed)
     handle_style = HANDLE_STYLES[rng.integers(len(HANDLE_STYLES))]
     body_shape = BODY_SHAPES[rng.integers(len(BODY_SHAPES))]
-    body_height = rng.uniform(0.10, 0.19)
+    # Squat bodies under an arch (stovetop kettles), so that both styles stand 15–25 cm.
+    body_height = rng.uniform(0.11, 0.19) if handle_style == "side" else rng.uniform(0.085, 0.14)
     bulge, bulge_shift = 0.0, 0.0
     if body_shape == "cylinder":
         top_ratio = rng.uniform(0.95, 1.05)
@@ -263,7 +265,7 @@ def sample_params(seed: int) -> dict:
                         min_clearance=2.5e-2, max_clearance=5.0e-2, min_thickness=6.0e-3)
     else:
         params.update({
-            "handle_arch_clearance": rng.uniform(3.5e-2, 6.0e-2),
+            "handle_arch_clearance": rng.uniform(3.5e-2, 5.5e-2),
             "handle_arch_exponent": rng.uniform(2.0, 3.5),
             "handle_foot_position": rng.uniform(0.2, 0.8),
         })
@@ -276,7 +278,7 @@ def _validate(params: dict) -> None:
         "bulge": (0.0, 0.6), "bulge_shift": (0.0, 1.0), "bottom_fillet": (1e-3, 0.03),
         "shoulder_fillet": (1e-3, 0.06), "lid_radius": (0.01, 0.15),
         "lid_lip": (1e-3, 0.02), "lid_dome_inset": (1e-3, 0.03),
-        "lid_dome_ratio": (0.0, 1.0), "knob_radius": (4e-3, 0.03),
+        "lid_dome_ratio": (0.05, 1.0), "knob_radius": (4e-3, 0.03),
         "knob_stem_height": (1e-3, 0.03), "knob_stem_radius": (2e-3, 0.03),
         "spout_height": (0.05, 0.9), "spout_base_radius": (5e-3, 0.04),
         "spout_tip_radius": (5e-3, 0.03), "spout_wall": (MIN_WALL, 0.01),
@@ -345,10 +347,14 @@ def _lid_profile(params: dict):
     if r_stem >= r_dome - 3.0e-3 or r_stem >= r_ball:
         raise ConfigError("kettle params: the knob does not fit on the lid")
     z_lip = seat + lip
+    # The dome is a spherical cap (an ellipse quadrant would bend tighter than the mesh
+    # resolves where it meets the lip).
     dome_height = params["lid_dome_ratio"] * r_dome
-    alpha = np.linspace(0.0, np.arccos(r_stem / r_dome),
-                        int(np.ceil(r_dome * 1.6 / prim.POLYLINE_SPACING)) + 2)
-    dome = np.stack([r_dome * np.cos(alpha), z_lip + dome_height * np.sin(alpha)], -1)
+    sphere = (r_dome ** 2 + dome_height ** 2) / (2.0 * dome_height)
+    centre_z = z_lip + dome_height - sphere
+    phi = np.linspace(np.arctan2(z_lip - centre_z, r_dome), np.arccos(r_stem / sphere),
+                      int(np.ceil(r_dome * 1.6 / prim.POLYLINE_SPACING)) + 2)
+    dome = np.stack([sphere * np.cos(phi), centre_z + sphere * np.sin(phi)], -1)
     stem_foot = dome[-1]
     neck = np.array([r_stem, stem_foot[1] + params["knob_stem_height"]])
     z_ball = neck[1] + np.sqrt(r_ball ** 2 - r_stem ** 2)
@@ -496,7 +502,10 @@ def build(params: dict, *, seed: int | None = None, name: str | None = None,
     crossings = spout.centerline_crossings(body.sdf)
     if not len(crossings):
         raise ConfigError("kettle params: the spout does not leave the body")
-    spout.param_range = (float(crossings.max()), float(spout.length))
+    # u ends 1 mm short of the tip's rounded lip, which (like the tip face and the bore)
+    # has no (u, v): a tube-side parametrization does not describe it.
+    spout.param_range = (float(crossings.max()),
+                         float(spout.length - spout.end_rounding[1] - 1.0e-3))
 
     # Smooth: the orifice's inner edge is rounded like the outer one.
     spout_sdf = prim.Subtracted(spout.sdf, prim.Culled(bore.sdf, *bore.bounds, 2.0e-3),
@@ -557,7 +566,7 @@ def build(params: dict, *, seed: int | None = None, name: str | None = None,
     r_feature = float(wall_radius(z_feature))
     keypoints = {
         "spout_orifice": tip_centre,
-        "spout_tip_top": tube_point(spout, (s1 - 2.0e-3 - s0) / (s1 - s0), 0.0),
+        "spout_tip_top": tube_point(spout, 1.0, 0.0),
         "spout_base": crease_point(spout, s0, 1.0, 1.0),
         "spout_base_bottom": crease_point(spout, s0, 1.0, -1.0),
         "handle_grasp": grasp_pp if grasp_pp[1] > grasp_mm[1] else grasp_mm,
@@ -580,7 +589,7 @@ def build(params: dict, *, seed: int | None = None, name: str | None = None,
         "spout_orifice_center": tip_centre,
         "spout_orifice_normal": tip_tangent / np.linalg.norm(tip_tangent),
         "spout_orifice_radius": float(spout_radius(spout.length) - params["spout_wall"]),
-        "spout_centerline": spout.frame_at_arclength(np.linspace(s0, s1, 64))[0],
+        "spout_centerline": spout.frame_at_arclength(np.linspace(s0, spout.length, 64))[0],
         "handle_centerline": handle.frame_at_arclength(np.linspace(h0, h1, 64))[0],
         "handle_style": params["handle_style"],
         "base_polygon": base_radius * np.stack([np.cos(angles), np.sin(angles)], -1),

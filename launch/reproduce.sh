@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Reproduces every committed benchmark in results/ on this machine, one after another.
+# Each writes results/<name>/metrics.json and config.json. Single process, single host:
+# the vmapped fits shard their stacked axis over all local devices on their own
+# (jax.sharding Mesh with a "shapes" axis), so a multi-GPU host needs nothing else.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash launch/setup.sh
+py=.venv/bin/python
+$py experiments/fit_sdfs.py --category mug --num_shapes 6
+$py experiments/fit_sdfs.py --mesh_dir ../shared/meshes/mug --up_axis y --front_axis=-z \
+    --num_shapes 3 --out_dir results/fit_sdfs_shapenet_mug
+$py experiments/train_library.py --category mug
+$py experiments/eval_correspondence.py
