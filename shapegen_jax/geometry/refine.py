@@ -6,13 +6,17 @@ The paper solves this with a line search along the gradient. Here the direction 
 unit vector d = -sgn(f(x)) grad f / |grad f| (so t is a distance), and t* is found in
 two bounded phases, vectorised over points and jit-compilable:
 
-  1. expansion: t = t0, 2 t0, 4 t0, ... up to t_max, until f(x + t d) has left the sign
-     of f(x); that brackets the first crossing between the last two step lengths;
+  1. march: steps of max(|f|, min_step) along the ray (sphere tracing: an SDF is
+     1-Lipschitz, so a step of |f| cannot jump over a surface; doubling steps would
+     jump over thin walls such as a mug's), until f(x + t d) leaves the sign of f(x).
+     That brackets the first crossing between the last two positions. For an exact
+     SDF the first step, t = |f(x)|, already lands on the nearest surface point;
   2. bisection: a fixed number of halvings of the bracket.
 
-A point whose ray never crosses the surface within t_max (a flat or zero gradient, a
-field without a zero level, a ray that leaves the shape's domain) keeps the best point
-seen on its ray (smallest |f|) and is flagged converged = False. Nothing is NaN: the
+A point whose ray does not cross the surface within the step budget and max_distance
+(a flat or zero gradient, a field without a zero level, a ray that leaves the shape's
+domain) keeps the best point seen on its ray (smallest |f|) and is flagged
+converged = False. Nothing is NaN: the
 gradient is normalised safely and non-finite gradients count as zero.
 
     refined, converged = refine(lambda p: model.apply(params, p), points)
@@ -27,6 +31,8 @@ from typing import Callable
 import chex
 import jax
 import jax.numpy as jnp
+
+from shapegen_jax.errors import ConfigError
 
 SDFFunction = Callable[[jax.Array], jax.Array]
 
@@ -57,7 +63,7 @@ def refine(sdf_fn: SDFFunction, points: jax.Array, min_step: float = 1e-3,
     """
     chex.assert_rank(points, 2)
     if not 0 < min_step <= max_distance:
-        raise ValueError(f"refine: need 0 < min_step <= max_distance, got {min_step}, "
+        raise ConfigError(f"refine: need 0 < min_step <= max_distance, got {min_step}, "
                          f"{max_distance}")
     # f is pointwise, so the vector-Jacobian product with ones is the per-point gradient.
     f0, pullback = jax.vjp(sdf_fn, points)

@@ -1,7 +1,7 @@
 """Spatial warp W: R^3 -> R^3 between two shapes: the LSTM warper of Deep Implicit
 Templates (DIT, Zheng et al. 2021), with the paper's "additional residual connection".
 
-An LSTM cell is unrolled for S steps; step s reads the current point p_s, and a Dense
+An LSTM cell runs for S steps; step s reads the current point p_s, and a Dense
 layer turns its hidden state into a per-axis scale s and translation t, giving
 p_{s+1} = (1 + s) * p_s + t. A chain of small point-dependent affine maps deforms space
 smoothly, and because the output layer starts at ~1e-5 the warp starts as the identity.

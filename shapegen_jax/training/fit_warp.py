@@ -58,7 +58,7 @@ class WarpFitConfig:
     """How spatial warps are trained. Distances are unit-cube units (DIT's / 2, see
     `losses.py` for how each DIT constant was rescaled)."""
 
-    model: WarpModelConfig = WarpModelConfig()
+    model: WarpModelConfig = WarpModelConfig()  # architecture of every warp.
     steps: int = 1200  # optimisation steps per warp (paper: 2 epochs of ~5M samples / 8192).
     batch_size: int = 8192  # samples per warp per step (paper: 8196).
     learning_rate: float = 5e-4  # initial Adam learning rate (DIT's warper).
@@ -106,20 +106,28 @@ def make_optimizer(config: WarpFitConfig) -> optax.GradientTransformation:
 
 def init_warp_params(model_config: WarpModelConfig, init_keys: jax.Array):
     """Stacked parameters of K identity-initialised warps. init_keys: [K, 2]."""
-    return _jitted_init(model_config)(init_keys)
+    init = _jitted_init(model_config)
+    return _stack([init(key) for key in np.asarray(init_keys)])
 
 
+def _stack(trees: list):
+    """Stacks K pytrees on a new axis 0 (host-side, so no program is compiled per K)."""
+    return jax.tree_util.tree_map(lambda *leaves: jnp.asarray(np.stack(leaves)), *trees)
+
+
+# Initialisation is jitted for ONE key and looped over the K keys: it compiles once
+# whatever K is (a vmapped init compiles again for every K), and eager init would
+# compile op by op. Either way it takes seconds on a CPU; the loop costs ms per warp.
 @functools.lru_cache(maxsize=None)
 def _jitted_init(model_config: WarpModelConfig):
-    # Eager init dispatches (and compiles) op by op; one jitted call is much faster.
     model = make_warp_model(model_config)
     dummy = jnp.zeros((1, 3), jnp.float32)
-    return jax.jit(jax.vmap(lambda key: model.init(key, dummy)))
+    return jax.jit(lambda key: model.init(key, dummy))
 
 
 @functools.lru_cache(maxsize=None)
 def _jitted_initial_state(config: WarpFitConfig):
-    """keys [K, 2] -> ({params, opt_state} stacked, data_keys [K, 2]), in one jitted call."""
+    """key [2] -> ({params, opt_state}, data_key [2]) of one warp."""
     model = make_warp_model(config.model)
     tx = make_optimizer(config)
     dummy = jnp.zeros((1, 3), jnp.float32)
@@ -129,7 +137,13 @@ def _jitted_initial_state(config: WarpFitConfig):
         params = model.init(init_key, dummy)
         return {"params": params, "opt_state": tx.init(params)}, data_key
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(one)
+
+
+def _initial_state(config: WarpFitConfig, keys: jax.Array):
+    """keys [K, 2] -> (stacked {params, opt_state}, data_keys [K, 2])."""
+    one = _jitted_initial_state(config)
+    return _stack([one(key) for key in np.asarray(keys)])
 
 
 def near_surface(points: np.ndarray, sdf: np.ndarray,
@@ -185,7 +199,8 @@ def _shard_map(fn, mesh: Mesh, in_specs, out_specs):
 @functools.lru_cache(maxsize=16)
 def _make_train_chunk(config: WarpFitConfig, sdf_model: SDFModelConfig, shared_source: bool,
                       mesh: Mesh):
-    """Cached, so fits with the same settings and shapes compile once. A jitted function that runs `steps_per_call` steps for all K warps at once.
+    """A jitted function that runs `steps_per_call` steps for all K warps at once (cached,
+    so fits with the same settings and shapes compile once).
 
     chunk(warp_params, opt_state, target_params, points, source_sdf, counts, data_keys,
           steps [C]) -> (warp_params, opt_state, terms [K, C, 3], totals [K, C]).
@@ -291,7 +306,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
     padded = -(-num_warps // num_devices) * num_devices
     train_chunk = _make_train_chunk(config, sdf_model, shared, mesh)
 
-    state, data_keys = _jitted_initial_state(config)(keys)
+    state, data_keys = _initial_state(config, keys)
 
     # Host-side slices: eager slicing of device arrays would compile one program each.
     target_sample = [np.asarray(leaf).reshape(num_warps, -1)[:, :4096]
@@ -366,11 +381,9 @@ def apply_warps(model_config: WarpModelConfig, params, points: jax.Array,
     """Warps K point sets. params: stacked [K, ...]; points: [K, N, 3] (or [N, 3], the
     same points through every warp). Returns [K, N, 3] as numpy, in chunks of `chunk`
     points so memory stays flat."""
-    model = make_warp_model(model_config)
     points = jnp.asarray(points, jnp.float32)
     shared = points.ndim == 2
-    batched = jax.jit(jax.vmap(lambda q, p: model.apply(q, p)[0],
-                               in_axes=(0, None if shared else 0)))
+    batched = _jitted_apply(model_config, shared)
     num = points.shape[-2]
     chunk = min(chunk, num)
     # Pad to whole chunks so every call has the same shape and compiles once.
@@ -379,3 +392,11 @@ def apply_warps(model_config: WarpModelConfig, params, points: jax.Array,
     out = [np.asarray(batched(params, padded[..., s:s + chunk, :]))
            for s in range(0, padded.shape[-2], chunk)]
     return np.concatenate(out, axis=1)[:, :num]
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted_apply(model_config: WarpModelConfig, shared: bool):
+    """Cached so repeated calls with the same shapes compile once."""
+    model = make_warp_model(model_config)
+    return jax.jit(jax.vmap(lambda q, p: model.apply(q, p)[0],
+                            in_axes=(0, None if shared else 0)))

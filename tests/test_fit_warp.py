@@ -1,0 +1,234 @@
+"""Warp-training losses and the vmapped, sharded, resumable warp fit."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shapegen_jax.errors import CheckpointError, ConfigError
+from shapegen_jax.models.sdf import SDFModelConfig
+from shapegen_jax.models.warp import WarpModelConfig
+from shapegen_jax.training import checkpoint as checkpoint_lib
+from shapegen_jax.training import losses
+from shapegen_jax.training.fit_sdf import SDFFitConfig, init_sdf_params, shape_keys
+from shapegen_jax.training.fit_warp import (WarpFitConfig, apply_warps, fit_warps,
+                                            init_warp_params)
+
+TINY_SDF = SDFModelConfig(num_levels=4, log2_table_size=10, min_resolution=4,
+                          max_resolution=32, hidden_dim=16, num_hidden_layers=1)
+# One config for every fit below, so the jitted step compiles once per shape of K.
+TINY = WarpFitConfig(model=WarpModelConfig(hidden_size=8, steps=4), steps=30, batch_size=128,
+                     learning_rate=5e-3, pointpair_anchors=16, steps_per_call=10,
+                     checkpoint_every=10)
+
+
+# --- losses -------------------------------------------------------------------------
+
+def test_sdf_consistency_clamps_both_sides():
+    warped = jnp.array([[0.3, -0.01, 0.02]])
+    source = jnp.array([0.5, 0.01, -0.02])
+    # |0.1 - 0.1| = 0 (both clamped), |-0.01 - 0.01|, |0.02 + 0.02|.
+    loss = losses.sdf_consistency_loss(warped, source, clamp=0.1)
+    np.testing.assert_allclose(float(loss), (0.0 + 0.02 + 0.04) / 3, rtol=1e-6)
+
+
+def test_sdf_curriculum_dead_zones_and_sign_weights():
+    warped = jnp.array([[0.05], [0.05]])
+    source = jnp.array([0.08])
+    # Level 0: error 0.03 inside its 0.04 dead zone. Level 1: 0.03 - 0.01, and the warped
+    # value is on the surface side of the source (sgn(gt) sgn(gt - pred) = 1): x (1 + 0.5).
+    loss = losses.sdf_consistency_loss(warped, source, 0.1, tolerances=(0.04, 0.01),
+                                       sign_weights=(0.0, 0.5))
+    np.testing.assert_allclose(float(loss), (0.0 + 0.02 * 1.5) / 2, rtol=1e-5)
+
+
+def test_pointwise_huber_values_and_finite_gradient_at_zero():
+    points = jnp.zeros((2, 3))
+    warped = jnp.array([[[0.1, 0.0, 0.0], [0.0, 0.0, 0.5]]])
+    delta = 0.2
+    expected = (0.5 * 0.1 ** 2 + (delta * 0.5 - 0.5 * delta ** 2)) / 2
+    np.testing.assert_allclose(float(losses.pointwise_loss(warped, points, delta)), expected,
+                               rtol=1e-6)
+    # The identity warp has zero displacement everywhere: sqrt's gradient would be inf.
+    grad = jax.jit(jax.grad(lambda w: losses.pointwise_loss(w, points, delta)))(
+        jnp.zeros((1, 2, 3)))
+    assert np.all(np.isfinite(np.asarray(grad))) and np.all(np.asarray(grad) == 0)
+
+
+def test_point_pair_zero_for_rigid_translation_with_finite_gradient():
+    points = jax.random.uniform(jax.random.PRNGKey(0), (40, 3))
+    translation = jnp.broadcast_to(jnp.array([0.1, -0.2, 0.05]), points.shape)
+    loss, grad = jax.jit(jax.value_and_grad(
+        lambda d: losses.point_pair_loss(points, d, 8, 0.5, 5e-4)))(translation)
+    assert float(loss) == 0.0
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_point_pair_hand_example():
+    points = jnp.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    moves = jnp.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    # One anchor (point 0) against points 1 and 2: stretch ratios 3 / 1 and 0 / 2.
+    loss = losses.point_pair_loss(points, moves, 1, epsilon=0.5, distance_floor=0.0)
+    np.testing.assert_allclose(float(loss), (2.5 + 0.0) / 2, rtol=1e-6)
+
+
+def test_regularisation_schedules():
+    weights = [losses.regularisation_weights(s, 1000, 0.01, 0.005, 0.05)
+               for s in (0, 25, 45, 50, 999)]
+    pw, pp = np.array([[float(a), float(b)] for a, b in weights]).T
+    np.testing.assert_allclose(pw, [0.1, 0.05, 0.01, 0.01, 0.01], rtol=1e-5)
+    np.testing.assert_allclose(pp, [0.0, 0.0025, 0.0045, 0.005, 0.005], rtol=1e-5)
+
+
+# --- fits ---------------------------------------------------------------------------
+# Every fit uses per-warp sources padded to SOURCE_ROWS and the TINY config, so all K = 1
+# fits (looped, resumed, the sharded reference) share one compiled step. The shared-source
+# path is exercised by the end-to-end test in test_warp.py.
+
+SOURCE_ROWS = 900
+
+
+def _sources(lengths, seed=0):
+    """Per-warp sphere samples, padded: points [K, 900, 3], sdf [K, 900], counts [K]."""
+    points = np.zeros((len(lengths), SOURCE_ROWS, 3), np.float32)
+    sdf = np.zeros((len(lengths), SOURCE_ROWS), np.float32)
+    for k, n in enumerate(lengths):
+        p = np.random.default_rng(seed + k).uniform(0.1, 0.9, (n, 3)).astype(np.float32)
+        points[k, :n], sdf[k, :n] = p, np.linalg.norm(p - 0.5, axis=1) - 0.3
+    return points, sdf, np.asarray(lengths, np.int32)
+
+
+# Untrained target SDFs do for equality tests. One jitted init looped over the keys
+# compiles once for every K (eager init would compile op by op).
+_init_target = jax.jit(
+    lambda key: init_sdf_params(SDFFitConfig(model=TINY_SDF), key[None]))
+
+
+def _targets(num, seed=1):
+    trees = [_init_target(key) for key in np.asarray(shape_keys(seed, num))]
+    return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.concatenate(a)), *trees)
+
+
+def _slice(tree, k):
+    # Host-side: eager slicing of device arrays compiles a program per leaf shape.
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[k:k + 1]), tree)
+
+
+def _fit_one(points, sdf, counts, targets, keys, k, **kwargs):
+    """Warp k of a stacked problem, fitted on its own (K = 1)."""
+    return fit_warps(points[k:k + 1], sdf[k:k + 1], _slice(targets, k), TINY_SDF,
+                     keys[k:k + 1], TINY, source_counts=counts[k:k + 1], progress=False,
+                     **kwargs)
+
+
+def test_vmapped_fit_equals_looped_fits():
+    points, sdf, counts = _sources([900, 600])
+    targets, keys = _targets(2), shape_keys(3, 2)
+    both = fit_warps(points, sdf, targets, TINY_SDF, keys, TINY, source_counts=counts,
+                     progress=False)
+    assert both.losses.shape == (2, 30, 3) and both.totals.shape == (2, 30)
+    assert np.all(np.isfinite(both.losses))
+    for k in range(2):
+        alone = _fit_one(points, sdf, counts, targets, keys, k)
+        np.testing.assert_allclose(both.losses[k], alone.losses[0], rtol=2e-4, atol=1e-6)
+        for a, b in zip(jax.tree_util.tree_leaves(both.params),
+                        jax.tree_util.tree_leaves(alone.params)):
+            np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[0]), rtol=2e-3,
+                                       atol=2e-5)
+
+
+def test_fit_resumes_after_interruption(tmp_path, monkeypatch):
+    points, sdf, counts = _sources([800])
+    targets, keys = _targets(1), shape_keys(0, 1)
+    reference = _fit_one(points, sdf, counts, targets, keys, 0)
+
+    original = checkpoint_lib.TrainingCheckpointer.maybe_save
+
+    def save_then_die(self, step, state, force=False):
+        original(self, step, state, force)
+        if step == 20:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint_lib.TrainingCheckpointer, "maybe_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        _fit_one(points, sdf, counts, targets, keys, 0, checkpoint_dir=tmp_path / "c")
+    monkeypatch.setattr(checkpoint_lib.TrainingCheckpointer, "maybe_save", original)
+    resumed = _fit_one(points, sdf, counts, targets, keys, 0, checkpoint_dir=tmp_path / "c")
+    assert np.all(resumed.losses[:, :20] == 0)  # those steps were not run again
+    np.testing.assert_allclose(resumed.losses[:, 20:], reference.losses[:, 20:], rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(resumed.params),
+                    jax.tree_util.tree_leaves(reference.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+    with pytest.raises(CheckpointError, match="different run"):
+        _fit_one(points, sdf, counts, targets, shape_keys(1, 1), 0,
+                 checkpoint_dir=tmp_path / "c")
+
+
+def test_bad_inputs_raise():
+    points, sdf, counts = _sources([100, 100])
+    with pytest.raises(ConfigError, match="target_sdf_params"):
+        fit_warps(points, sdf, _targets(3), TINY_SDF, shape_keys(0, 2), TINY,
+                  source_counts=counts, progress=False)
+    with pytest.raises(ConfigError, match="steps"):
+        WarpFitConfig(steps=0)
+
+
+def test_apply_warps_routes_each_warp_and_chunks():
+    config = WarpModelConfig(hidden_size=8, steps=4)
+    params = init_warp_params(config, shape_keys(0, 2))
+    # Warp 1 translates: each of the 4 steps adds b in the internal frame (2 x unit cube).
+    b = np.array([0.01, -0.02, 0.03], np.float32)
+    bias = params["params"]["step"]["affine"]["bias"]
+    params["params"]["step"]["affine"]["bias"] = bias.at[1, 3:].set(b)
+    points = np.asarray(jax.random.uniform(jax.random.PRNGKey(1), (2, 50, 3)))
+    warped = apply_warps(config, params, points, chunk=16)  # 50 = 3 chunks + padding
+    assert warped.shape == (2, 50, 3)
+    np.testing.assert_allclose(warped[0], points[0], atol=1e-3)
+    np.testing.assert_allclose(warped[1], points[1] + 4 * b / 2, atol=1e-3)
+    shared = apply_warps(config, params, points[0], chunk=16)
+    np.testing.assert_allclose(shared[0], warped[0], rtol=1e-6, atol=1e-7)
+
+
+_SHARDED_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    sys.path.insert(0, sys.argv[1])
+    import test_fit_warp as t
+    from shapegen_jax.training.fit_warp import fit_warps
+    assert len(jax.devices()) == 4, jax.devices()
+    points, sdf, counts = t._sources(t.SHARDED_LENGTHS)
+    result = fit_warps(points, sdf, t._targets(3), t.TINY_SDF, t.shape_keys(7, 3), t.TINY,
+                       source_counts=counts, progress=False)  # K = 3 padded to 4 devices
+    leaves = jax.tree_util.tree_leaves(result.params)
+    np.savez(sys.argv[2], losses=result.losses, *[np.asarray(a) for a in leaves])
+""")
+SHARDED_LENGTHS = [900, 700, 800]
+
+
+def test_sharded_fit_equals_single_device(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    out = tmp_path / "sharded.npz"
+    done = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(Path(__file__).parent),
+                           str(out)], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sharded = np.load(out)
+    # The single-device reference: each warp fitted alone, in this (one-device) process.
+    points, sdf, counts = _sources(SHARDED_LENGTHS)
+    targets, keys = _targets(3), shape_keys(7, 3)
+    for k in range(3):
+        alone = _fit_one(points, sdf, counts, targets, keys, k)
+        np.testing.assert_allclose(sharded["losses"][k], alone.losses[0], rtol=1e-5,
+                                   atol=1e-7)
+        leaves = jax.tree_util.tree_leaves(alone.params)
+        for i, leaf in enumerate(leaves):
+            assert sharded[f"arr_{i}"].shape[0] == 3  # the padding warp was dropped
+            np.testing.assert_allclose(sharded[f"arr_{i}"][k], np.asarray(leaf[0]),
+                                       rtol=1e-5, atol=1e-6)
