@@ -92,8 +92,17 @@ def make_optimizer(config: SDFFitConfig) -> optax.GradientTransformation:
 
 
 def sdf_loss(predicted: jax.Array, target: jax.Array, clamp: float) -> jax.Array:
-    """Clamped L1 (DeepSDF): both sides clipped to [-clamp, clamp]. [B], [B] -> []."""
-    return jnp.mean(jnp.abs(jnp.clip(predicted, -clamp, clamp) - jnp.clip(target, -clamp, clamp)))
+    """Clamped L1 (DeepSDF's |clip(pred) - clip(target)|) without its dead zone. [B], [B] -> [].
+
+    Clipping the prediction zeroes the gradient wherever it has overshot the clamp,
+    even when the target lies inside the band; a small shape whose field starts
+    positive everywhere then never learns its interior. So the prediction is compared
+    unclipped to targets inside the band, and only pushed to the clamp's side for
+    targets beyond it (where the two losses agree).
+    """
+    inside_band = jnp.abs(target) < clamp
+    beyond = jax.nn.relu(clamp - jnp.sign(target) * predicted)
+    return jnp.mean(jnp.where(inside_band, jnp.abs(predicted - target), beyond))
 
 
 def init_sdf_params(config: SDFFitConfig, init_keys: jax.Array):

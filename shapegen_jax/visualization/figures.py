@@ -14,6 +14,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import open3d as o3d  # noqa: E402
 import trimesh  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
@@ -21,11 +22,18 @@ _LIGHT = np.array([0.4, -0.5, 0.77])
 
 
 def _face_budget(mesh: trimesh.Trimesh, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """Triangles [F', 3, 3] and their normals [F', 3], at most max_faces of them."""
-    faces = np.arange(len(mesh.faces))
-    if len(faces) > max_faces:
-        faces = np.random.default_rng(0).choice(faces, max_faces, replace=False)
-    return mesh.triangles[faces], mesh.face_normals[faces]
+    """Triangles [F', 3, 3] and their normals [F', 3] of a mesh simplified to about
+    max_faces faces. Vertex clustering (open3d) keeps the surface closed; dropping faces
+    at random would leave a speckle of tiny triangles."""
+    if len(mesh.faces) > max_faces:
+        simple = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                           o3d.utility.Vector3iVector(mesh.faces))
+        voxel = float(np.max(mesh.extents)) / np.sqrt(max_faces / 6.0)
+        simple = simple.simplify_vertex_clustering(voxel_size=voxel)
+        simple.remove_degenerate_triangles()
+        mesh = trimesh.Trimesh(np.asarray(simple.vertices), np.asarray(simple.triangles),
+                               process=False)
+    return mesh.triangles, mesh.face_normals
 
 
 def _set_equal_axes(ax, points: np.ndarray) -> None:
@@ -38,7 +46,7 @@ def _set_equal_axes(ax, points: np.ndarray) -> None:
     ax.set_axis_off()
 
 
-def draw_mesh(ax, mesh: trimesh.Trimesh, color=(0.55, 0.7, 0.9), max_faces: int = 12000) -> None:
+def draw_mesh(ax, mesh: trimesh.Trimesh, color=(0.55, 0.7, 0.9), max_faces: int = 8000) -> None:
     """Flat-shaded mesh on a 3D axis."""
     triangles, normals = _face_budget(mesh, max_faces)
     shade = 0.35 + 0.65 * np.abs(normals @ (_LIGHT / np.linalg.norm(_LIGHT)))
