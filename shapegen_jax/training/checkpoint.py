@@ -35,6 +35,16 @@ def fingerprint(*parts: Any) -> str:
     return digest.hexdigest()[:16]
 
 
+def chunk_end(step: int, total_steps: int, steps_per_call: int, checkpoint_every: int) -> int:
+    """Where the jitted chunk that starts at `step` ends: after `steps_per_call` steps,
+    but never past the run's end or the next checkpoint boundary, so that a resumed run
+    replays exactly the chunks of an uninterrupted one."""
+    end = min(step + steps_per_call, total_steps)
+    if checkpoint_every > 0:
+        end = min(end, (step // checkpoint_every + 1) * checkpoint_every)
+    return end
+
+
 class TrainingCheckpointer:
     """Saves and restores a training state pytree every `every` steps.
 

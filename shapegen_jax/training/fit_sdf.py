@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model
-from shapegen_jax.training.checkpoint import TrainingCheckpointer, fingerprint
+from shapegen_jax.training.checkpoint import TrainingCheckpointer, chunk_end, fingerprint
 from shapegen_jax.utils.config_flags import to_dict
 
 
@@ -185,10 +185,7 @@ def fit_sdfs(data: SDFTrainingData, keys: jax.Array, config: SDFFitConfig,
     began = time.perf_counter()
     step = start
     while step < config.steps:
-        # Stop each chunk at a checkpoint boundary so resumes land on the same steps.
-        end = min(step + config.steps_per_call, config.steps)
-        if config.checkpoint_every > 0:
-            end = min(end, (step // config.checkpoint_every + 1) * config.checkpoint_every)
+        end = chunk_end(step, config.steps, config.steps_per_call, config.checkpoint_every)
         steps = jnp.arange(step, end, dtype=jnp.int32)
         p, o, chunk_losses = train_chunk(state["params"], state["opt_state"], data.points,
                                          data.sdf, data.counts, data_keys, steps)

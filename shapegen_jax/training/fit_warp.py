@@ -46,7 +46,7 @@ from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model
 from shapegen_jax.models.warp import NUM_INTERMEDIATES, WarpModelConfig, make_warp_model
 from shapegen_jax.training import losses
-from shapegen_jax.training.checkpoint import TrainingCheckpointer, fingerprint
+from shapegen_jax.training.checkpoint import TrainingCheckpointer, chunk_end, fingerprint
 from shapegen_jax.utils.config_flags import to_dict
 
 SHAPES_AXIS = "shapes"
@@ -340,10 +340,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
     began = time.perf_counter()
     step = start
     while step < config.steps:
-        # Stop each chunk at a checkpoint boundary so resumes land on the same steps.
-        end = min(step + config.steps_per_call, config.steps)
-        if config.checkpoint_every > 0:
-            end = min(end, (step // config.checkpoint_every + 1) * config.checkpoint_every)
+        end = chunk_end(step, config.steps, config.steps_per_call, config.checkpoint_every)
         steps = jax.device_put(np.arange(step, end, dtype=np.int32), replicated)
         p, o, chunk_terms, chunk_totals = train_chunk(
             state["params"], state["opt_state"], target_params, source_points, source_sdf,

@@ -46,6 +46,15 @@ def _set_equal_axes(ax, points: np.ndarray) -> None:
     ax.set_axis_off()
 
 
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def draw_mesh(ax, mesh: trimesh.Trimesh, color=(0.55, 0.7, 0.9), max_faces: int = 8000) -> None:
     """Flat-shaded mesh on a 3D axis."""
     triangles, normals = _face_budget(mesh, max_faces)
@@ -74,12 +83,7 @@ def mesh_grid_figure(rows: Sequence[Sequence[trimesh.Trimesh | None]], row_title
             if j == 0:
                 ax.text2D(-0.1, 0.5, row_titles[i], transform=ax.transAxes, rotation=90,
                           va="center", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def point_sets_figure(point_sets: Sequence[np.ndarray], colors: Sequence[np.ndarray],
@@ -94,9 +98,4 @@ def point_sets_figure(point_sets: Sequence[np.ndarray], colors: Sequence[np.ndar
                    depthshade=False, linewidths=0)
         _set_equal_axes(ax, points)
         ax.set_title(title, fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
