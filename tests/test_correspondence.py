@@ -1,0 +1,123 @@
+"""Correspondence baselines, the benchmark's metrics, and eval_correspondence.py --quick."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from shapegen_jax.correspondence import (CPDConfig, FPFHConfig, PreparedShape, cpd, fpfh_nn,
+                                         nonrigid_cpd, uniform_scaling)
+from shapegen_jax.correspondence.benchmark import (SUMMARY_KEYS, balanced_accuracy,
+                                                   part_correct, point_errors)
+from shapegen_jax.shapes import procedural
+from shapegen_jax.shapes.sources import from_procedural, from_trimesh
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_KETTLES = ROOT / ".." / "shared" / "meshes" / "kettle"
+
+
+@pytest.fixture(scope="module")
+def mug():
+    # A TEST_SEEDS mug: not rotationally symmetric (the handle), with part labels.
+    return PreparedShape(from_procedural(procedural.make_shape("mug", procedural.TEST_SEEDS[0])))
+
+
+@pytest.fixture(scope="module")
+def queries(mug):
+    # Surface points of the mesh itself, so the closest point of a query is the query.
+    points, _ = trimesh.sample.sample_surface(mug.record.mesh, 200, seed=3)
+    return np.asarray(points, np.float64)
+
+
+def test_uniform_scaling_maps_a_shape_onto_itself_exactly(mug, queries):
+    mapped = uniform_scaling(queries, mug, mug)
+    assert point_errors(mapped, queries).max() < 1e-6  # float32 closest-point queries
+
+
+def test_uniform_scaling_on_a_scaled_copy_gives_the_scaled_points(mug, queries):
+    scaled = mug.record.mesh.copy()
+    scaled.apply_scale(1.7)  # about the origin, the base centre of the canonical frame
+    mapped = uniform_scaling(queries, mug, from_trimesh(scaled, "scaled_mug"))
+    assert point_errors(mapped, 1.7 * queries).max() < 1e-6
+
+
+def test_uniform_scaling_uses_the_given_refiner(mug, queries):
+    seen = []
+
+    def refine(unit):
+        seen.append(unit)
+        return unit  # a perfect SDF at surface points leaves them where they are
+
+    mapped = uniform_scaling(queries, mug, mug, refine_b=refine)
+    assert len(seen) == 1 and np.allclose(seen[0], mug.record.normalization.to_unit(queries))
+    assert point_errors(mapped, queries).max() < 1e-9
+
+
+def test_cpd_maps_a_shape_onto_itself_with_small_error(mug, queries):
+    mapped = cpd(queries, mug, mug, CPDConfig(num_points=300, max_iterations=20))
+    # Identical sample sets: the drift is ~0 and the snap puts points back on the mesh.
+    assert np.mean(point_errors(mapped, queries)) < 1e-4
+
+
+def test_nonrigid_cpd_recovers_a_smooth_deformation():
+    rng = np.random.default_rng(0)
+    source = rng.random((200, 3))
+    target = source * np.array([1.2, 0.9, 1.0]) + 0.05
+    field = nonrigid_cpd(source, target, CPDConfig(max_iterations=60))
+    before = np.abs(source - target).mean()
+    assert np.abs(field.transform(source) - target).mean() < 0.1 * before
+
+
+def test_fpfh_maps_a_shape_onto_itself_with_small_error(mug, queries):
+    mapped = fpfh_nn(queries, mug, mug, FPFHConfig(num_points=1500))
+    # Same samples, same descriptors: a query lands on its nearest sample (a few mm
+    # away at 1500 samples), unless two samples share a descriptor (a mug is
+    # rotationally symmetric away from the handle).
+    errors = point_errors(mapped, queries)
+    assert np.median(errors) < 5e-3 and np.mean(errors < 1e-2) > 0.9
+
+
+def test_point_errors_part_correct_and_balanced_accuracy_on_hand_built_cases():
+    predicted = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 3.0, 4.0]])
+    truth = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(point_errors(predicted, truth), [0.0, 1.0, 5.0])
+    np.testing.assert_array_equal(part_correct([0, 1, 1, 2], [0, 1, 2, 2]),
+                                  [True, True, False, True])
+    # 4 body points (3 right), 1 handle point (right): plain accuracy 0.8, balanced 0.875.
+    acc, per_part = balanced_accuracy([0, 0, 0, 1, 1], [0, 0, 0, 0, 1])
+    assert acc == pytest.approx(0.875) and per_part == {0: 0.75, 1: 1.0}
+    # A part with no true point is skipped, not counted as 0.
+    acc, per_part = balanced_accuracy([0, 1], [0, 1], labels=[0, 1, 2])
+    assert acc == 1.0 and set(per_part) == {0, 1}
+
+
+def test_eval_correspondence_quick_writes_metrics(tmp_path):
+    args = [sys.executable, str(ROOT / "experiments" / "eval_correspondence.py"), "--quick",
+            f"--out_dir={tmp_path}", "--categories=mug"]
+    if not SHARED_KETTLES.exists():
+        args.append("--kettle_mesh_dir=")
+    result = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    names = ("shapegen", "shapegen_norefine", "uniform_scaling", "cpd", "fpfh_nn")
+    assert tuple(metrics["methods"]) == names
+    for name in names:
+        entry = metrics["methods"][name]
+        for key in ("kp_err_mm_mean", "kp_err_pct_mean", "dense_err_mm_mean",
+                    "part_correct_rate", "kettle_part_transfer_acc", "seconds"):
+            assert key in entry
+        assert set(SUMMARY_KEYS) <= set(entry["per_category"]["mug"])
+        assert entry["kp_err_mm_mean"] > 0 and 0 <= entry["part_correct_rate"] <= 1
+        assert "handle_outer_apex" in entry["per_keypoint"]["mug"]
+        if SHARED_KETTLES.exists():
+            assert 0 <= entry["kettle_part_transfer_acc"] <= 1
+    # Even a 20-step warp lands within centimetres: a lost map is a whole mug off.
+    assert metrics["methods"]["shapegen"]["kp_err_mm_mean"] < 40
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["categories"] == ["mug"] and config["num_sources"] == 1
+    assert (tmp_path / "correspondence.png").stat().st_size > 10000
+    assert "shapegen" in result.stdout and "kp mm" in result.stdout
