@@ -8,7 +8,6 @@ the only place that knows about sources is here.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 from pathlib import Path
 from typing import Iterable, Union
@@ -51,13 +50,6 @@ class ShapeRecord:
     def metric_size(self) -> float:
         """Largest bounding-box extent in metres."""
         return float(np.max(self.mesh.extents))
-
-    def mesh_hash(self) -> str:
-        """A content hash of the unit-cube mesh (cache keys, manifests)."""
-        digest = hashlib.sha256()
-        digest.update(np.ascontiguousarray(self.mesh_unit.vertices, np.float64).tobytes())
-        digest.update(np.ascontiguousarray(self.mesh_unit.faces, np.int64).tobytes())
-        return digest.hexdigest()[:16]
 
 
 def _record(name: str, source: str, mesh: trimesh.Trimesh, **kwargs) -> ShapeRecord:
