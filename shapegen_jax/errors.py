@@ -17,3 +17,8 @@ class ConfigError(ShapeGenError, ValueError):
 
 class CheckpointError(ShapeGenError):
     """A checkpoint or library directory is missing, corrupt or of the wrong kind."""
+
+
+class DemoFormatError(ShapeGenError, ValueError):
+    """A source-demo folder or its annotation.json cannot be used: a missing file, a
+    frame count that disagrees, a non-rigid pose, a bad tstamp or keypoint mode, ..."""
