@@ -1,0 +1,166 @@
+"""Novel observations (paper Sec. III-C "Novel Observation Generation"), in depth-image
+space:
+
+  1. the source object's pixels are removed by its mask and filled from the
+     empty-workspace depth;
+  2. the arm (foreground = depth differs from the empty depth, minus every object mask)
+     is back-projected, translated by T^g_t and splatted back with a z-buffer;
+  3. S_j is ray-cast at T_j(t) (open3d, host side: `ObjectRenderer`);
+  4. the three layers are composited by a per-pixel depth minimum, so occlusions between
+     arm, object and scene come out right;
+  5. the composite is back-projected, moved to the robot base frame and cropped to the
+     workspace box; `sampling.downsample` then picks N points.
+
+Steps 1, 2, 4 and 5 are one jitted jnp function (`composite_frame`), vmapped over a
+chunk of frames. Depths are metres; "no reading" is 0 in files and +inf inside.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from shapegen_jax.geometry import se3
+
+
+def pixel_rays(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Camera-frame ray directions through pixel centres with z = 1, so a ray parameter
+    is the depth itself. Returns [H, W, 3] float32."""
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).astype(np.float32)
+
+
+class ObjectRenderer:
+    """Ray-casts one mesh (in its own canonical frame) into the camera at any pose.
+
+    Only the pixels inside the projected bounding box of the mesh are cast: an object
+    covers a small part of the image, and a full 640x480 cast of a ~220k-face library
+    mesh costs ~70 ms against ~1-3 ms for its box.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, intrinsics: np.ndarray, width: int,
+                 height: int, max_faces: int = 0):
+        """mesh: metres, canonical frame. max_faces: decimate above this many faces
+        (quadric, open3d); 0 keeps the mesh as it is."""
+        vertices = np.asarray(mesh.vertices, np.float64)
+        faces = np.asarray(mesh.faces, np.int64)
+        if max_faces and len(faces) > max_faces:
+            legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
+                                               o3d.utility.Vector3iVector(faces))
+            legacy = legacy.simplify_quadric_decimation(int(max_faces))
+            vertices, faces = np.asarray(legacy.vertices), np.asarray(legacy.triangles)
+        self.num_faces = len(faces)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                                 o3d.core.Tensor(faces.astype(np.uint32)))
+        lo, hi = vertices.min(0), vertices.max(0)
+        self.corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                 for z in (lo[2], hi[2])])  # [8, 3]
+        self.intrinsics = np.asarray(intrinsics, np.float64)
+        self.width, self.height = int(width), int(height)
+        self.rays = pixel_rays(self.intrinsics, self.width, self.height)
+
+    def _box(self, pose: np.ndarray) -> tuple[int, int, int, int] | None:
+        """Pixel rectangle (u0, u1, v0, v1), end-exclusive, that holds the projection of
+        the mesh at pose; None when it is entirely off screen or behind the camera."""
+        corners = self.corners @ pose[:3, :3].T + pose[:3, 3]
+        if np.all(corners[:, 2] <= 1e-6):
+            return None
+        if np.any(corners[:, 2] <= 1e-6):  # straddles the camera plane: cast everything
+            return 0, self.width, 0, self.height
+        pixels = corners[:, :2] / corners[:, 2:] * np.diag(self.intrinsics)[:2] \
+            + self.intrinsics[:2, 2]
+        u0, v0 = np.floor(pixels.min(0)).astype(int) - 1
+        u1, v1 = np.ceil(pixels.max(0)).astype(int) + 2
+        u0, v0 = max(u0, 0), max(v0, 0)
+        u1, v1 = min(u1, self.width), min(v1, self.height)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return u0, u1, v0, v1
+
+    def render(self, pose: np.ndarray) -> np.ndarray:
+        """Depth of the mesh at pose [4, 4] (mesh frame -> camera). Returns [H, W]
+        float32 metres, +inf where the mesh is not hit."""
+        depth = np.full((self.height, self.width), np.inf, np.float32)
+        pose = np.asarray(pose, np.float64)
+        box = self._box(pose)
+        if box is None:
+            return depth
+        u0, u1, v0, v1 = box
+        directions = self.rays[v0:v1, u0:u1].reshape(-1, 3)
+        # Cast in the mesh frame: the scene is built once per shape, not per pose.
+        rotation_t = pose[:3, :3].T
+        origin = (-rotation_t @ pose[:3, 3]).astype(np.float32)
+        rays = np.empty((len(directions), 6), np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = directions @ rotation_t.T.astype(np.float32)
+        hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        depth[v0:v1, u0:u1] = hit.reshape(v1 - v0, u1 - u0)  # open3d gives inf on a miss
+        return depth
+
+
+def _composite_one(depth, empty, remove_mask, keep_mask, object_depth, offset, intrinsics,
+                   camera_to_base, box_min, box_max, foreground_threshold):
+    height, width = depth.shape
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    inf = jnp.asarray(jnp.inf, depth.dtype)
+    valid = depth > 0
+    empty_valid = empty > 0
+    foreground = valid & (~empty_valid | (jnp.abs(depth - empty) > foreground_threshold))
+    arm = foreground & ~remove_mask & ~keep_mask
+
+    # 1. Scene without the source object and without the arm (the arm is re-added
+    #    after its move); holes take the empty workspace.
+    scene = jnp.where(remove_mask | arm, empty, depth)
+    scene = jnp.where(scene > 0, scene, inf)
+
+    # 2. The arm, moved by T^g_t and splatted with a scatter-min (the z-buffer).
+    v, u = jnp.meshgrid(jnp.arange(height), jnp.arange(width), indexing="ij")
+    x = (u - cx) / fx * depth
+    y = (v - cy) / fy * depth
+    moved = jnp.stack([x, y, depth], -1) + offset  # [H, W, 3]
+    z = moved[..., 2]
+    safe_z = jnp.where(z > 1e-6, z, 1.0)
+    u_new = jnp.round(moved[..., 0] / safe_z * fx + cx).astype(jnp.int32)
+    v_new = jnp.round(moved[..., 1] / safe_z * fy + cy).astype(jnp.int32)
+    inside = arm & (z > 1e-6) & (u_new >= 0) & (u_new < width) & (v_new >= 0) & (v_new < height)
+    target = jnp.where(inside, v_new * width + u_new, height * width)  # overflow slot
+    arm_depth = jnp.full(height * width + 1, inf, depth.dtype).at[target.ravel()].min(
+        jnp.where(inside, z, inf).ravel())[:-1].reshape(height, width)
+
+    # 3 + 4. Composite: nearest surface wins.
+    composite = jnp.minimum(jnp.minimum(scene, arm_depth), object_depth)
+
+    # 5. Back-project, to the base frame, crop.
+    finite = jnp.isfinite(composite)
+    zc = jnp.where(finite, composite, 0.0)
+    camera_points = jnp.stack([(u - cx) / fx * zc, (v - cy) / fy * zc, zc], -1).reshape(-1, 3)
+    base_points = se3.transform_points(camera_to_base, camera_points)
+    keep = (finite.ravel() & jnp.all(base_points >= box_min, -1)
+            & jnp.all(base_points <= box_max, -1))
+    return composite, base_points, keep
+
+
+@jax.jit
+def composite_frames(depth, empty, remove_mask, keep_mask, object_depth, offsets, intrinsics,
+                     camera_to_base, box_min, box_max, foreground_threshold):
+    """Composites a chunk of C frames (vmapped).
+
+    depth: [C, H, W] source depth, metres (0 = no reading); empty: [H, W] empty-workspace
+    depth; remove_mask: [C, H, W] bool, pixels of the substituted object(s); keep_mask:
+    [C, H, W] bool, pixels of other objects (not arm, not moved); object_depth: [C, H, W]
+    render of S_j at T_j(t) (+inf = miss); offsets: [C, 3] camera-frame t of T^g_t;
+    intrinsics: [3, 3]; camera_to_base: [4, 4]; box_min, box_max: [3] workspace box in
+    the base frame; foreground_threshold: metres of depth change that count as foreground.
+
+    Returns composite depth [C, H, W] (+inf = nothing), base-frame points [C, H*W, 3] and
+    keep [C, H*W] bool (finite and inside the box).
+    """
+    one = lambda d, r, k, o, t: _composite_one(d, empty, r, k, o, t, intrinsics,
+                                               camera_to_base, box_min, box_max,
+                                               foreground_threshold)
+    return jax.vmap(one)(depth, remove_mask, keep_mask, object_depth, offsets)

@@ -1,0 +1,89 @@
+"""Downsampling a composited point cloud to N points, and how well a sample covers it.
+
+FPS is the costly step of generation on a CPU. The methods (chosen by measurement; see
+`experiments/bench_generate.py`, which reports time and coverage of each):
+
+  "fps":       exact farthest-point sampling of all points (fpsample's bucket QuickFPS).
+  "voxel_fps": a voxel grid first keeps one point per cell, with the cell size chosen so
+               that about `oversample` x N cells are occupied; exact FPS then picks N of
+               those. The grid removes only points closer than a cell to a kept one, so
+               the coverage stays within a fraction of a cell of exact FPS at a fraction
+               of its cost.
+  "random":    uniform random subset (the cheap baseline; poor worst-case coverage).
+
+Fewer input points than N are padded by repeating points (DP3 expects exactly N).
+"""
+
+from __future__ import annotations
+
+import fpsample
+import numpy as np
+from scipy.spatial import cKDTree
+
+METHODS = ("fps", "voxel_fps", "random")
+
+
+def _pad(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) == 0:
+        return np.zeros((count, 3), np.float32)
+    extra = rng.integers(0, len(points), count - len(points))
+    return np.concatenate([points, points[extra]], 0)
+
+
+def _fps(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    # kd-tree height 7 measured fastest for 10k-200k inputs and N = 8192.
+    start = int(rng.integers(0, len(points)))
+    return points[fpsample.bucket_fps_kdline_sampling(points, count, h=7, start_idx=start)]
+
+
+def voxel_subsample(points: np.ndarray, target: int, iterations: int = 6) -> np.ndarray:
+    """About `target` points, one per occupied voxel (the first one in it), with
+    the cell size searched geometrically from the bounding box. points: [M, 3] -> [K, 3]
+    with K >= target whenever M >= target."""
+    lo = points.min(0)
+    extent = np.maximum(points.max(0) - lo, 1e-6)
+    # Surfaces, not volumes: occupied cells grow ~ 1 / size^2.
+    size = float(np.sqrt(np.sum(extent[:2] * extent[1:]) / target))
+    best = points
+    for _ in range(iterations):
+        cells = np.floor((points - lo) / size).astype(np.int64)
+        dims = cells.max(0) + 1
+        keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]  # exact, no hash
+        _, first = np.unique(keys, return_index=True)
+        if len(first) >= target:
+            best = points[first]
+            if len(first) <= 1.3 * target:
+                break
+            size *= np.sqrt(len(first) / (1.15 * target))
+        else:
+            size *= np.sqrt(len(first) / (1.15 * target))
+    return best
+
+
+def downsample(points: np.ndarray, count: int, method: str = "voxel_fps",
+               oversample: float = 1.5, seed: int = 0) -> np.ndarray:
+    """points: [M, 3] float32 -> [count, 3] float32."""
+    rng = np.random.default_rng(seed)
+    points = np.ascontiguousarray(points, np.float32)
+    if len(points) <= count:
+        return _pad(points, count, rng)
+    if method == "random":
+        return points[rng.choice(len(points), count, replace=False)]
+    if method == "voxel_fps":
+        candidates = voxel_subsample(points, int(oversample * count))
+        if len(candidates) <= count:
+            return _pad(candidates, count, rng)
+        return _fps(np.ascontiguousarray(candidates), count, rng)
+    if method == "fps":
+        return _fps(points, count, rng)
+    raise ValueError(f"unknown downsampling method '{method}'; one of {', '.join(METHODS)}")
+
+
+def coverage(points: np.ndarray, sample: np.ndarray) -> dict[str, float]:
+    """How far the full cloud lies from the sample: mean, 99th percentile and max of the
+    distance from every point of `points` [M, 3] to its nearest sample point [N, 3], in
+    millimetres (FPS minimises the max)."""
+    distance, _ = cKDTree(sample).query(points)
+    return {"mean_mm": float(distance.mean() * 1e3),
+            "p99_mm": float(np.percentile(distance, 99) * 1e3),
+            "max_mm": float(distance.max() * 1e3)}

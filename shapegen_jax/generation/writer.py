@@ -1,0 +1,135 @@
+"""A DP3 / ManiFlow replay-buffer zarr, written one episode at a time.
+
+Layout (zarr v2, blosc zstd compression):
+
+    data/point_cloud  [T, N, 3] float32   base frame, metres
+    data/state        [T, 10]  float32    robot state at frame t (see below)
+    data/action       [T, 10]  float32    commanded pose (see below)
+    meta/episode_ends [E]      int64      cumulative frame counts (DP3's ReplayBuffer)
+    .zattrs           {"state_layout", "action_layout", "episodes": [per-episode metadata]}
+
+A pose row is [x, y, z, r11, r21, r31, r12, r22, r32, width]: the end-effector position
+in the base frame (metres), the first two columns of its rotation matrix (the continuous
+"6D" rotation of Zhou et al. 2019: rebuild the third column by a cross product), and
+the gripper width (metres). state[t] is the pose at frame t, what the observation shows;
+action[t] is the pose commanded next, a_{t+1} (the last frame repeats a_{L-1}), the DP3
+real-world convention. With action_is_next=False, action[t] = state[t].
+
+Memory: `add_episode` receives one episode and appends it; nothing from earlier episodes
+is kept, so memory is bounded by one episode however many are written.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import zarr
+from numcodecs import Blosc
+
+POSE_LAYOUT = ["x", "y", "z", "r11", "r21", "r31", "r12", "r22", "r32", "gripper_width"]
+POSE_DIM = len(POSE_LAYOUT)
+
+
+def pose_rows(poses: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """poses [L, 4, 4], widths [L] -> [L, 10] float32 rows of POSE_LAYOUT."""
+    poses = np.asarray(poses)
+    rotation6d = np.concatenate([poses[:, :3, 0], poses[:, :3, 1]], axis=1)
+    return np.concatenate([poses[:, :3, 3], rotation6d, np.asarray(widths)[:, None]],
+                          axis=1).astype(np.float32)
+
+
+def rows_to_poses(rows: np.ndarray) -> np.ndarray:
+    """Inverse of `pose_rows` (without widths): [L, 10] -> [L, 4, 4], Gram-Schmidt on the
+    two stored columns."""
+    rows = np.asarray(rows, np.float64)
+    a = rows[:, 3:6] / np.linalg.norm(rows[:, 3:6], axis=1, keepdims=True)
+    b = rows[:, 6:9] - np.sum(a * rows[:, 6:9], axis=1, keepdims=True) * a
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = a, b, np.cross(a, b)
+    poses[:, :3, 3] = rows[:, :3]
+    return poses
+
+
+class EpisodeWriter:
+    """Appends episodes to a DP3/ManiFlow zarr.
+
+        writer = EpisodeWriter("generated/hang_mug.zarr", num_points=8192)
+        writer.add_episode(points [L, N, 3], actions [L, 4, 4], widths [L], metadata)
+    """
+
+    def __init__(self, path: Path | str, num_points: int, append: bool = False,
+                 chunk_frames: int = 100, action_is_next: bool = True,
+                 compression_level: int = 3):
+        """path: the .zarr directory; append: keep the episodes already there (a partial
+        last episode, from a crash, is cut off), else start a new store.
+        chunk_frames: frames per zarr chunk."""
+        self.path = Path(path)
+        self.num_points = int(num_points)
+        self.action_is_next = action_is_next
+        self.compressor = Blosc(cname="zstd", clevel=compression_level, shuffle=Blosc.SHUFFLE)
+        exists = (self.path / ".zgroup").exists()
+        self.root = zarr.open_group(str(self.path), mode="a" if append and exists else "w")
+        if "data" not in self.root:
+            data = self.root.create_group("data")
+            meta = self.root.create_group("meta")
+            data.zeros("point_cloud", shape=(0, self.num_points, 3),
+                       chunks=(chunk_frames, self.num_points, 3), dtype="f4",
+                       compressor=self.compressor)
+            for key in ("state", "action"):
+                data.zeros(key, shape=(0, POSE_DIM), chunks=(max(chunk_frames, 1000), POSE_DIM),
+                           dtype="f4", compressor=self.compressor)
+            meta.zeros("episode_ends", shape=(0,), chunks=(1000,), dtype="i8",
+                       compressor=self.compressor)
+            self.root.attrs.update({"state_layout": POSE_LAYOUT, "action_layout": POSE_LAYOUT,
+                                    "action_is_next": action_is_next, "episodes": []})
+        self._truncate_partial()
+
+    def _truncate_partial(self) -> None:
+        ends = self.root["meta/episode_ends"][:]
+        total = int(ends[-1]) if len(ends) else 0
+        for key in ("point_cloud", "state", "action"):
+            array = self.root["data"][key]
+            if array.shape[0] != total:
+                array.resize((total,) + array.shape[1:])
+        episodes = self.root.attrs.get("episodes", [])
+        if len(episodes) != len(ends):
+            self.root.attrs["episodes"] = episodes[:len(ends)]
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.root["meta/episode_ends"].shape[0])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.root["data/point_cloud"].shape[0])
+
+    def add_episode(self, points: np.ndarray, actions: np.ndarray, widths: np.ndarray,
+                    metadata: dict | None = None) -> None:
+        """points: [L, N, 3] float32 base frame; actions: [L, 4, 4] end-effector -> base;
+        widths: [L] metres; metadata: JSON-able, stored in .zattrs["episodes"]."""
+        points = np.asarray(points, np.float32)
+        if points.ndim != 3 or points.shape[1:] != (self.num_points, 3):
+            raise ValueError(f"points must be [L, {self.num_points}, 3], got {points.shape}")
+        state = pose_rows(actions, widths)
+        action = np.concatenate([state[1:], state[-1:]], 0) if self.action_is_next else state
+        data = self.root["data"]
+        # Point clouds first, episode_ends last: a crash in between leaves frames past
+        # the last end, which the next append-open cuts off.
+        data["point_cloud"].append(points)
+        data["state"].append(state)
+        data["action"].append(action)
+        episodes = list(self.root.attrs.get("episodes", []))
+        episodes.append(json.loads(json.dumps(metadata or {}, default=_jsonable)))
+        self.root.attrs["episodes"] = episodes
+        self.root["meta/episode_ends"].append(np.asarray([self.num_frames], np.int64))
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return str(value)
