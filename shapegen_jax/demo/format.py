@@ -1,0 +1,752 @@
+"""The source-demo folder: what a robot user records with an RGB-D camera, SAM2 and
+FoundationPose, and what function-aware generation reads.
+
+    demo/
+      meta.json            {"intrinsics": [[fx,0,cx],[0,fy,cy],[0,0,1]], "width": W,
+                            "height": H, "depth_scale": 0.001, "T_c2b": [[4x4]], "fps": 10,
+                            "objects": {"<name>": {"category": "mug",
+                                                   "up_axis": "z", "front_axis": "x"}},
+                            "task": "hang_mug"}                 # task optional
+      rgb/%06d.png         optional, 8-bit RGB
+      depth/%06d.png       uint16, depth_scale metres per unit (millimetres), 0 = no reading
+      masks/<name>/%06d.png  8-bit, 0 background / 255 object
+      poses/<name>.npy     [L, 4, 4] mesh-file frame -> camera (FoundationPose)
+      actions.npy          [L, 4, 4] end-effector pose in the robot base frame
+      gripper.npy          [L] gripper width, metres
+      empty_depth.png      uint16, the empty workspace
+      meshes/<name>.obj    the scanned S_a, metres (.ply/.stl/.off/.glb also read)
+      annotation.json      the paper's schema, see annotation.py
+
+    demo = load_demo("demos/hang_mug_0", library_categories=["mug"])
+    depth = demo.depth(12)                   # [H, W] float32 metres
+    T = demo.objects["mug"].poses[12]        # canonical mug frame -> camera
+
+Canonical frames. The annotator clicks keypoints on the mesh file and FoundationPose
+tracks the mesh file's frame, but generation works in the object's canonical frame (z
+up, base on z = 0, centred on the body axis, front toward +x; see
+shapes/mesh_io.py). meta.json's `up_axis`/`front_axis` (default "z"/"x") say how the
+file is oriented. The loader calls `mesh_io.load_shape(mesh, up_axis, front_axis)`,
+which rotates the file so up -> +z and front -> +x and then TRANSLATES it so its base
+lies on z = 0 and its body axis (the centre of the cross-section 5% up the height) on
+x = y = 0. That gives the rigid `file_to_canonical` F [4, 4], and everything in a
+SourceDemo is in canonical frames:
+
+    mesh_canonical = F · mesh_file
+    poses_canonical[t] = poses_file[t] @ inv(F)     # so poses·points is unchanged
+    points_canonical = F · points_file              # annotation keypoints, anchors
+
+No rescale: load_shape gets neither metric_size nor a category, so its scale is exactly
+1 (the same as metric_size = the mesh's own largest extent, without the float round
+trip): a demo mesh is metric already. A mesh that is canonical already (base on z = 0,
+centred as above, with the default "z"/"x") gets F = identity: translations under
+SNAP_TRANSLATION (1 micron; the body-axis section of a marching-cubes mesh is off by
+~5e-9 m) are rounding, and are dropped so poses and keypoints come back bit for bit.
+
+Validation. `load_demo` checks everything before it returns, and raises DemoFormatError
+with one line "<file>: <field>: <problem>" for: a missing file or folder, bad JSON,
+meta.json fields that are missing or of the wrong shape (K 3x3, T_c2b rigid, ...), a
+frame count that disagrees between depth/, rgb/, masks/<name>/, poses, actions and
+gripper, missing frames (gaps in the %06d numbering), an image of the wrong size or
+dtype, poses or actions that are not rigid or contain NaN, everything parse_annotation
+checks (tstamps, modes, "ditto" first, "rigid" with < 3 points, gripped without
+gripper_keypoint, ...), annotated objects absent from meta.json, a category mismatch, a
+category the Shape Library lacks, and keypoints more than KEYPOINT_TOLERANCE (1 cm)
+from the scanned mesh. Reading stays lazy where that is cheap: validation reads only
+PNG headers (size and mode), and `depth(t)` reads one PNG.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import cv2
+import numpy as np
+import trimesh
+from PIL import Image
+
+from shapegen_jax.demo.annotation import Annotation, parse_annotation, read_json
+from shapegen_jax.errors import ConfigError, DemoFormatError, MeshLoadError
+from shapegen_jax.geometry import se3
+from shapegen_jax.shapes import mesh_io
+
+META_FILE = "meta.json"
+ANNOTATION_FILE = "annotation.json"
+ACTIONS_FILE = "actions.npy"
+GRIPPER_FILE = "gripper.npy"
+EMPTY_DEPTH_FILE = "empty_depth.png"
+DEPTH_DIR, RGB_DIR, MASKS_DIR, POSES_DIR, MESHES_DIR = "depth", "rgb", "masks", "poses", "meshes"
+# Everything write_demo creates; it clears exactly these before writing again.
+DEMO_ENTRIES = (META_FILE, ANNOTATION_FILE, ACTIONS_FILE, GRIPPER_FILE, EMPTY_DEPTH_FILE,
+                DEPTH_DIR, RGB_DIR, MASKS_DIR, POSES_DIR, MESHES_DIR)
+FRAME_NAME = re.compile(r"^(\d{6})\.png$")
+
+# Max of |R^T R - I|, |det R - 1| and the last row's error (se3.rigidity_error). float32
+# pose files from trackers sit near 1e-7; a scaled or sheared matrix is far above.
+RIGIDITY_TOLERANCE = 1e-4
+# Annotated points farther than this from the scanned surface are a click on the wrong
+# object or in the wrong frame (paper: points are clicked on the mesh in Blender).
+KEYPOINT_TOLERANCE = 0.01
+SNAP_TRANSLATION = 1e-6
+DEFAULT_UP_AXIS, DEFAULT_FRONT_AXIS = "z", "x"
+
+# PIL modes by image kind. PIL reads only the header, so checking all frames is cheap.
+_DEPTH_MODES = ("I;16", "I;16B", "I;16L")
+_MASK_MODES = ("L", "1")
+_RGB_MODES = ("RGB",)
+
+
+# ----------------------------------------------------------------------------- records
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraMeta:
+    """The camera part of meta.json.
+
+    Attributes:
+      intrinsics: [3, 3] float64 K (OpenCV pinhole, pixels).
+      width, height: image size W, H in pixels.
+      depth_scale: metres per depth-PNG unit (0.001: millimetres).
+      T_c2b: [4, 4] float64, camera frame -> robot base frame (p_b = T_c2b p_c).
+      fps: frames per second of the recording.
+    """
+
+    intrinsics: np.ndarray
+    width: int
+    height: int
+    depth_scale: float
+    T_c2b: np.ndarray
+    fps: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "intrinsics", np.asarray(self.intrinsics, np.float64))
+        object.__setattr__(self, "T_c2b", np.asarray(self.T_c2b, np.float64))
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "depth_scale", float(self.depth_scale))
+        object.__setattr__(self, "fps", float(self.fps))
+
+    def to_json(self) -> dict:
+        fps = int(self.fps) if float(self.fps).is_integer() else float(self.fps)
+        return {"intrinsics": self.intrinsics.tolist(), "width": self.width,
+                "height": self.height, "depth_scale": self.depth_scale,
+                "T_c2b": self.T_c2b.tolist(), "fps": fps}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], source: str = META_FILE) -> "CameraMeta":
+        """Validates the camera fields of a meta.json dict; DemoFormatError on failure."""
+        intrinsics = _matrix(data, "intrinsics", (3, 3), source)
+        if not np.allclose(intrinsics[2], [0.0, 0.0, 1.0]) or intrinsics[0, 0] <= 0 \
+                or intrinsics[1, 1] <= 0:
+            raise DemoFormatError(f"{source}: intrinsics: must be [[fx,0,cx],[0,fy,cy],"
+                                  f"[0,0,1]] with fx, fy > 0, got {intrinsics.tolist()}")
+        T_c2b = _matrix(data, "T_c2b", (4, 4), source)
+        error = float(se3.rigidity_error(T_c2b))
+        if not error < RIGIDITY_TOLERANCE:
+            raise DemoFormatError(f"{source}: T_c2b: not a rigid transform (rigidity error "
+                                  f"{error:.3g} > {RIGIDITY_TOLERANCE:g})")
+        return cls(intrinsics=intrinsics, width=_positive(data, "width", source, integer=True),
+                   height=_positive(data, "height", source, integer=True),
+                   depth_scale=_positive(data, "depth_scale", source),
+                   T_c2b=T_c2b, fps=_positive(data, "fps", source))
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoObject:
+    """One tracked object, in its canonical frame.
+
+    Attributes:
+      name: key in meta.json objects (and masks/, poses/, meshes/).
+      category: e.g. "mug".
+      mesh: the scanned S_a, trimesh, metres, canonical frame (cleaned by mesh_io).
+      poses: [L, 4, 4] float64, canonical object frame -> camera, per frame.
+      file_to_canonical: [4, 4] float64 rigid F, mesh-file frame -> canonical frame.
+      mesh_path: the mesh file it was read from.
+      up_axis, front_axis: the mesh file's up and front directions (meta.json).
+    """
+
+    name: str
+    category: str
+    mesh: trimesh.Trimesh
+    poses: np.ndarray
+    file_to_canonical: np.ndarray
+    mesh_path: Path | None = None
+    up_axis: str = DEFAULT_UP_AXIS
+    front_axis: str = DEFAULT_FRONT_AXIS
+
+
+@dataclasses.dataclass
+class SourceDemo:
+    """A validated source demo (see load_demo). Images are read lazily from `root`.
+
+    Attributes:
+      root: the demo folder.
+      camera: CameraMeta.
+      num_frames: L.
+      objects: name -> DemoObject (canonical meshes and poses).
+      actions: [L, 4, 4] float64, end-effector pose in the base frame.
+      gripper: [L] float64, gripper width in metres.
+      empty_depth: [H, W] float32 metres, the empty workspace (0 = no reading).
+      annotation: Annotation with every point in its object's canonical frame.
+      task: meta.json "task", or None.
+    """
+
+    root: Path
+    camera: CameraMeta
+    num_frames: int
+    objects: dict[str, DemoObject]
+    actions: np.ndarray
+    gripper: np.ndarray
+    empty_depth: np.ndarray
+    annotation: Annotation
+    task: str | None = None
+
+    @property
+    def has_rgb(self) -> bool:
+        return (self.root / RGB_DIR).is_dir()
+
+    def _frame(self, t: int) -> int:
+        t = int(t)
+        if not 0 <= t < self.num_frames:
+            raise IndexError(f"frame {t} outside [0, {self.num_frames - 1}] of {self.root}")
+        return t
+
+    def depth(self, t: int) -> np.ndarray:
+        """Frame t's depth, [H, W] float32 metres (0 = no reading)."""
+        path = self.root / DEPTH_DIR / f"{self._frame(t):06d}.png"
+        return _read_depth(path, self.camera)
+
+    def rgb(self, t: int) -> np.ndarray | None:
+        """Frame t's colour image, [H, W, 3] uint8 RGB, or None without rgb/."""
+        t = self._frame(t)
+        if not self.has_rgb:
+            return None
+        path = self.root / RGB_DIR / f"{t:06d}.png"
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise DemoFormatError(f"{path}: cannot be read as a PNG")
+        return np.ascontiguousarray(image[..., ::-1])  # OpenCV reads BGR
+
+    def mask(self, name: str, t: int) -> np.ndarray:
+        """Object `name`'s mask in frame t, [H, W] bool."""
+        if name not in self.objects:
+            raise KeyError(f"no object '{name}' in {self.root}; objects: "
+                           + ", ".join(self.objects))
+        path = self.root / MASKS_DIR / name / f"{self._frame(t):06d}.png"
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise DemoFormatError(f"{path}: cannot be read as a PNG")
+        if image.ndim == 3:
+            image = image[..., 0]
+        return image > 0
+
+    def depth_stack(self) -> np.ndarray:
+        """All depth frames, [L, H, W] float32 metres."""
+        return np.stack([self.depth(t) for t in range(self.num_frames)])
+
+    def masks_stack(self, name: str) -> np.ndarray:
+        """All masks of object `name`, [L, H, W] bool."""
+        return np.stack([self.mask(name, t) for t in range(self.num_frames)])
+
+
+# ----------------------------------------------------------------------------- small checks
+
+
+def _matrix(data: Mapping[str, Any], key: str, shape: tuple[int, ...], source: str) -> np.ndarray:
+    if key not in data:
+        raise DemoFormatError(f"{source}: {key}: missing")
+    try:
+        array = np.asarray(data[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DemoFormatError(f"{source}: {key}: must be a {shape} array of numbers") from None
+    if array.shape != shape:
+        raise DemoFormatError(f"{source}: {key}: must have shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise DemoFormatError(f"{source}: {key}: contains NaN or inf")
+    return array
+
+
+def _positive(data: Mapping[str, Any], key: str, source: str, integer: bool = False):
+    if key not in data:
+        raise DemoFormatError(f"{source}: {key}: missing")
+    value = data[key]
+    kind = int if integer else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kind) or not np.isfinite(value) \
+            or value <= 0:
+        what = "a positive integer" if integer else "a positive number"
+        raise DemoFormatError(f"{source}: {key}: must be {what}, got {value!r}")
+    return value
+
+
+def _frame_count(directory: Path, expected: int | None, reference: str | None) -> int:
+    """Number of %06d.png frames in `directory`, which must be numbered 0..L-1 without
+    gaps, and equal `expected` (the count of `reference`) when given."""
+    if not directory.is_dir():
+        raise DemoFormatError(f"{directory}: folder missing")
+    indices = []
+    for path in directory.iterdir():
+        if path.name.startswith(".") or path.suffix.lower() != ".png":
+            continue  # .DS_Store, notes, ...: not frames
+        match = FRAME_NAME.match(path.name)
+        if match is None:
+            raise DemoFormatError(f"{path}: frame name must be %06d.png (e.g. 000000.png)")
+        indices.append(int(match.group(1)))
+    if not indices:
+        raise DemoFormatError(f"{directory}: no %06d.png frames")
+    count = max(indices) + 1
+    missing = sorted(set(range(count)) - set(indices))
+    if missing:
+        shown = ", ".join(f"{i:06d}.png" for i in missing[:5])
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise DemoFormatError(f"{directory}: missing frame(s) {shown}{more} (frames must be "
+                              "numbered from 000000.png without gaps)")
+    if expected is not None and count != expected:
+        raise DemoFormatError(f"{directory}: {count} frames, but {reference} has {expected}")
+    return count
+
+
+def _check_images(directory: Path, count: int, camera: CameraMeta, modes: tuple[str, ...],
+                  what: str) -> None:
+    """Reads only the PNG headers of frames 0..count-1: size must be W x H and the mode
+    one of `modes`."""
+    for t in range(count):
+        _check_image(directory / f"{t:06d}.png", camera, modes, what)
+
+
+def _check_image(path: Path, camera: CameraMeta, modes: tuple[str, ...], what: str) -> None:
+    if not path.is_file():
+        raise DemoFormatError(f"{path}: file missing")
+    try:
+        with Image.open(path) as image:
+            size, mode, kind = image.size, image.mode, image.format
+    except Exception:  # noqa: BLE001 - PIL raises many types for a broken file
+        raise DemoFormatError(f"{path}: cannot be read as a PNG") from None
+    if kind != "PNG":
+        raise DemoFormatError(f"{path}: is {kind}, not a PNG")
+    if size != (camera.width, camera.height):
+        raise DemoFormatError(f"{path}: size {size[0]}x{size[1]} differs from the depth's "
+                              f"{camera.width}x{camera.height} (meta.json width x height)")
+    if mode not in modes:
+        raise DemoFormatError(f"{path}: must be {what}, got PIL mode {mode}")
+
+
+def _read_depth(path: Path, camera: CameraMeta) -> np.ndarray:
+    """uint16 depth PNG -> [H, W] float32 metres."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DemoFormatError(f"{path}: cannot be read as a PNG")
+    if raw.dtype != np.uint16 or raw.shape != (camera.height, camera.width):
+        raise DemoFormatError(f"{path}: must be uint16 {camera.height}x{camera.width}, "
+                              f"got {raw.dtype} {raw.shape}")
+    return raw.astype(np.float32) * np.float32(camera.depth_scale)
+
+
+def _load_array(path: Path, shape: tuple[int, ...]) -> np.ndarray:
+    """A .npy of `shape` (-1 matches anything) with finite values, as float64."""
+    if not path.is_file():
+        raise DemoFormatError(f"{path}: file missing")
+    try:
+        array = np.load(path, allow_pickle=False)
+    except Exception as error:  # noqa: BLE001 - numpy's errors vary by corruption
+        raise DemoFormatError(f"{path}: cannot be read as .npy ({type(error).__name__})") from None
+    if array.ndim != len(shape) or any(s != -1 and a != s for a, s in zip(array.shape, shape)):
+        wanted = "[" + ", ".join("L" if s == -1 else str(s) for s in shape) + "]"
+        raise DemoFormatError(f"{path}: shape {list(array.shape)}, expected {wanted}")
+    if not np.issubdtype(array.dtype, np.number):
+        raise DemoFormatError(f"{path}: dtype {array.dtype} is not numeric")
+    array = array.astype(np.float64)
+    finite = np.isfinite(array).reshape(len(array), -1).all(axis=1)
+    if not finite.all():
+        raise DemoFormatError(f"{path}: frame {int(np.argmin(finite))} contains NaN or inf")
+    return array
+
+
+def _load_transforms(path: Path, count: int, reference: str) -> np.ndarray:
+    """[L, 4, 4] rigid transforms; L must equal `count`."""
+    transforms = _load_array(path, (-1, 4, 4))
+    if len(transforms) != count:
+        raise DemoFormatError(f"{path}: {len(transforms)} frames, but {reference} has {count}")
+    errors = np.asarray(se3.rigidity_error(transforms))
+    if not np.all(errors < RIGIDITY_TOLERANCE):
+        t = int(np.argmax(errors))
+        raise DemoFormatError(f"{path}: frame {t} is not a rigid transform (rigidity error "
+                              f"{errors[t]:.3g} > {RIGIDITY_TOLERANCE:g})")
+    return transforms
+
+
+def _mesh_path(root: Path, name: str) -> Path:
+    for extension in mesh_io.MESH_EXTENSIONS:
+        path = root / MESHES_DIR / f"{name}{extension}"
+        if path.is_file():
+            return path
+    raise DemoFormatError(f"{root / MESHES_DIR / name}.obj: file missing (mesh of object "
+                          f"'{name}' of {META_FILE})")
+
+
+def load_canonical_mesh(path: Path, up_axis: str = DEFAULT_UP_AXIS,
+                        front_axis: str = DEFAULT_FRONT_AXIS
+                        ) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """A scanned mesh in its canonical frame, unscaled (module docstring).
+
+    Returns:
+      mesh: trimesh, metres, canonical frame.
+      file_to_canonical: [4, 4] float64 rigid transform F, file -> canonical.
+    """
+    try:
+        mesh, info = mesh_io.load_shape(path, up_axis=up_axis, front_axis=front_axis)
+    except (MeshLoadError, ConfigError) as error:
+        raise DemoFormatError(str(error)) from None
+    transform = np.array(info.file_to_metric, dtype=np.float64)
+    shift = transform[:3, 3].copy()
+    if np.linalg.norm(shift) < SNAP_TRANSLATION:
+        transform[:3, 3] = 0.0
+        mesh.apply_translation(-shift)
+    # The rotation is a signed axis permutation; rounding it makes it exactly orthonormal.
+    transform[:3, :3] = np.round(transform[:3, :3])
+    return mesh, transform
+
+
+def _invert_rigid(transform: np.ndarray) -> np.ndarray:
+    inverse = np.eye(4)
+    inverse[:3, :3] = transform[:3, :3].T
+    inverse[:3, 3] = -transform[:3, :3].T @ transform[:3, 3]
+    return inverse
+
+
+def _surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Unsigned distance [N] of points [N, 3] to the mesh surface (open3d; trimesh's
+    proximity query needs rtree, which is not installed)."""
+    import open3d as o3d  # lazy: open3d is slow to import and only this check needs it
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    query = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
+    return scene.compute_distance(query).numpy().astype(np.float64)
+
+
+def _check_keypoints(annotation: Annotation, objects: dict[str, DemoObject],
+                     source: str) -> None:
+    """Every annotated point (canonical frame) within KEYPOINT_TOLERANCE of its mesh:
+    functional points and gripper_keypoint on the object, anchor points on the anchor."""
+    # (object whose mesh the points lie on, field name, points [N, 3]) per check.
+    groups: list[tuple[str, str, np.ndarray]] = []
+    for name, obj in annotation.objects.items():
+        if obj.gripper_keypoint is not None:
+            groups.append((name, f"objects.{name}.gripper_keypoint", obj.gripper_keypoint[None]))
+        for i, functional in enumerate(obj.functionals):
+            if functional.ditto:
+                continue  # the same points as an entry already checked
+            field = f"objects.{name}.functionals[{i}]"
+            groups.append((name, f"{field}.keypoints.points", functional.points))
+            if functional.anchor_object is not None:
+                groups.append((functional.anchor_object, f"{field}.anchor.points",
+                               functional.anchor_points))
+    for target in {g[0] for g in groups}:
+        mine = [g for g in groups if g[0] == target]
+        distances = _surface_distance(objects[target].mesh,
+                                      np.concatenate([g[2] for g in mine]))
+        start = 0
+        for _, field, points in mine:
+            chunk = distances[start:start + len(points)]
+            start += len(points)
+            if np.all(chunk <= KEYPOINT_TOLERANCE):
+                continue
+            k = int(np.argmax(chunk))
+            raise DemoFormatError(
+                f"{source}: {field}[{k}]: {chunk[k]:.4f} m from the surface of "
+                f"{objects[target].mesh_path} (limit {KEYPOINT_TOLERANCE} m; points are in "
+                "the mesh file's frame, metres)")
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def _parse_meta_objects(meta: Mapping[str, Any], source: str) -> dict[str, dict]:
+    objects = meta.get("objects")
+    if objects is None:
+        raise DemoFormatError(f"{source}: objects: missing")
+    if not isinstance(objects, dict) or not objects:
+        raise DemoFormatError(f"{source}: objects: must be a non-empty object of "
+                              "name -> {category, up_axis, front_axis}")
+    parsed = {}
+    for name, entry in objects.items():
+        field = f"objects.{name}"
+        if not isinstance(entry, dict):
+            raise DemoFormatError(f"{source}: {field}: must be an object with a category")
+        if not name or "/" in name or name.startswith("."):
+            raise DemoFormatError(f"{source}: {field}: not usable as a file name")
+        category = entry.get("category")
+        if not isinstance(category, str) or not category:
+            raise DemoFormatError(f"{source}: {field}.category: must be a string, "
+                                  f"got {category!r}")
+        up_axis = entry.get("up_axis", DEFAULT_UP_AXIS)
+        front_axis = entry.get("front_axis", DEFAULT_FRONT_AXIS)
+        try:
+            mesh_io.canonical_rotation(str(up_axis), str(front_axis))
+        except ConfigError as error:
+            raise DemoFormatError(f"{source}: {field}.up_axis/front_axis: {error}") from None
+        parsed[name] = {"category": category, "up_axis": str(up_axis),
+                        "front_axis": str(front_axis)}
+    return parsed
+
+
+def load_demo(path: str | os.PathLike,
+              library_categories: Iterable[str] | None = None) -> SourceDemo:
+    """Reads and validates a source-demo folder (module docstring) into canonical frames.
+
+    Args:
+      path: the demo folder.
+      library_categories: categories the Shape Library(ies) can substitute; when given,
+        every annotated object with functionals (the ones function-aware generation
+        replaces) must have one of them.
+
+    Returns a SourceDemo. Raises DemoFormatError (one line naming file and field) for
+    anything that generation could not use; nothing is generated from a demo that fails.
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise DemoFormatError(f"{root}: demo folder does not exist")
+
+    # Cheap checks first (JSON, headers, small arrays), the mesh loads last.
+    meta_path = root / META_FILE
+    meta = read_json(meta_path)
+    if not isinstance(meta, dict):
+        raise DemoFormatError(f"{meta_path}: must be a JSON object")
+    camera = CameraMeta.from_json(meta, str(meta_path))
+    meta_objects = _parse_meta_objects(meta, str(meta_path))
+    task = meta.get("task")
+    if task is not None and not isinstance(task, str):
+        raise DemoFormatError(f"{meta_path}: task: must be a string, got {task!r}")
+
+    depth_dir = root / DEPTH_DIR
+    num_frames = _frame_count(depth_dir, None, None)
+    reference = f"{depth_dir}/"
+    _check_images(depth_dir, num_frames, camera, _DEPTH_MODES, "a uint16 depth PNG")
+    if (root / RGB_DIR).exists():
+        _frame_count(root / RGB_DIR, num_frames, reference)
+        _check_images(root / RGB_DIR, num_frames, camera, _RGB_MODES, "an 8-bit RGB PNG")
+
+    annotation_path = root / ANNOTATION_FILE
+    annotation = parse_annotation(read_json(annotation_path), str(annotation_path), num_frames)
+    for name, obj in annotation.objects.items():
+        if name not in meta_objects:
+            raise DemoFormatError(
+                f"{annotation_path}: objects.{name}: not an object of {META_FILE} (it has no "
+                f"pose, mesh or mask); {META_FILE} objects: " + ", ".join(meta_objects))
+        if obj.category != meta_objects[name]["category"]:
+            raise DemoFormatError(
+                f"{annotation_path}: objects.{name}.category: '{obj.category}', but "
+                f"{META_FILE} says '{meta_objects[name]['category']}'")
+    if library_categories is not None:
+        available = sorted(set(library_categories))
+        for name, obj in annotation.objects.items():
+            if obj.functionals and obj.category not in available:
+                raise DemoFormatError(
+                    f"{annotation_path}: objects.{name}.category: the Shape Library has no "
+                    f"'{obj.category}' (library categories: {', '.join(available) or 'none'})")
+
+    file_poses = {}
+    for name in meta_objects:
+        mask_dir = root / MASKS_DIR / name
+        _frame_count(mask_dir, num_frames, reference)
+        _check_images(mask_dir, num_frames, camera, _MASK_MODES, "an 8-bit 0/255 mask PNG")
+        file_poses[name] = _load_transforms(root / POSES_DIR / f"{name}.npy", num_frames,
+                                            reference)
+        _mesh_path(root, name)  # exists: fail before the slow loads below
+    actions = _load_transforms(root / ACTIONS_FILE, num_frames, reference)
+    gripper = _load_array(root / GRIPPER_FILE, (-1,))
+    if len(gripper) != num_frames:
+        raise DemoFormatError(f"{root / GRIPPER_FILE}: {len(gripper)} frames, but "
+                              f"{reference} has {num_frames}")
+    if np.any(gripper < 0):
+        raise DemoFormatError(f"{root / GRIPPER_FILE}: frame {int(np.argmax(gripper < 0))} "
+                              "has a negative width")
+    empty_path = root / EMPTY_DEPTH_FILE
+    _check_image(empty_path, camera, _DEPTH_MODES, "a uint16 depth PNG")
+    empty_depth = _read_depth(empty_path, camera)
+
+    objects: dict[str, DemoObject] = {}
+    for name, entry in meta_objects.items():
+        mesh_path = _mesh_path(root, name)
+        mesh, file_to_canonical = load_canonical_mesh(mesh_path, entry["up_axis"],
+                                                      entry["front_axis"])
+        objects[name] = DemoObject(
+            name=name, category=entry["category"], mesh=mesh,
+            poses=file_poses[name] @ _invert_rigid(file_to_canonical),
+            file_to_canonical=file_to_canonical, mesh_path=mesh_path,
+            up_axis=entry["up_axis"], front_axis=entry["front_axis"])
+    annotation = annotation.transformed(
+        {name: obj.file_to_canonical for name, obj in objects.items()})
+    _check_keypoints(annotation, objects, str(annotation_path))
+
+    return SourceDemo(root=root, camera=camera, num_frames=num_frames, objects=objects,
+                      actions=actions, gripper=gripper, empty_depth=empty_depth,
+                      annotation=annotation, task=task)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def _json_default(value: Any) -> Any:
+    """numpy arrays and scalars in an annotation dict become JSON lists and numbers."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON-serializable")
+
+
+def _write_json(path: Path, data: Any) -> None:
+    with open(path, "w", encoding="utf-8") as handle:
+        json.dump(data, handle, indent=2, default=_json_default)
+        handle.write("\n")
+
+
+def _expect(name: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    array = np.asarray(array)
+    if array.shape != shape:
+        raise DemoFormatError(f"write_demo: {name}: shape {list(array.shape)}, "
+                              f"expected {list(shape)}")
+    return array
+
+
+def _depth_to_png(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    """[H, W] metres -> uint16 units. NaN, inf, <= 0 and out-of-range values become 0
+    (the sensor convention for "no reading") rather than being clipped to a false depth."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        units = np.round(np.asarray(depth, np.float64) / depth_scale)
+    valid = np.isfinite(units) & (units > 0) & (units <= np.iinfo(np.uint16).max)
+    return np.where(valid, units, 0).astype(np.uint16)
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), image):
+        raise DemoFormatError(f"{path}: could not be written")
+
+
+def _clear_previous(root: Path) -> None:
+    """Removes the entries of an earlier demo in `root`, so no stale frames survive a
+    shorter rewrite. Only DEMO_ENTRIES, and only in a folder that holds a meta.json:
+    anything else is never deleted."""
+    if not root.exists():
+        return
+    present = [root / entry for entry in DEMO_ENTRIES if (root / entry).exists()]
+    if present and not (root / META_FILE).is_file():
+        raise DemoFormatError(f"{root}: holds {present[0].name} but no {META_FILE}; not "
+                              "overwriting a folder that is not a demo")
+    for entry in present:
+        if entry.is_dir():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+
+
+def write_demo(path: str | os.PathLike, camera: CameraMeta, depth: np.ndarray,
+               masks: Mapping[str, np.ndarray],
+               objects: Mapping[str, tuple[str, trimesh.Trimesh, np.ndarray]],
+               actions: np.ndarray, gripper: np.ndarray, empty_depth: np.ndarray,
+               annotation: dict | Annotation, rgb: np.ndarray | None = None,
+               task: str | None = None, *, validate: bool = True) -> Path:
+    """Writes a demo folder (module docstring) that load_demo reads back.
+
+    Meshes are written as given, with up_axis "z" / front_axis "x": pass them in the
+    canonical frame, so the file frame IS the canonical frame and poses and annotation
+    points come back unchanged. Only geometry is written to the .obj (no materials).
+
+    Args:
+      path: the folder; created, or an earlier demo in it replaced (see _clear_previous).
+      camera: CameraMeta.
+      depth: [L, H, W] metres (0, NaN or inf = no reading).
+      masks: name -> [L, H, W] bool, one per object.
+      objects: name -> (category, mesh (trimesh, metres, canonical), poses [L, 4, 4]
+        canonical object -> camera).
+      actions: [L, 4, 4] end-effector poses in the base frame.
+      gripper: [L] widths in metres.
+      empty_depth: [H, W] metres.
+      annotation: the paper-schema dict (points in the meshes' frames), or an Annotation.
+      rgb: [L, H, W, 3] uint8 or None.
+      task: meta.json "task", or None.
+      validate: load the written folder with load_demo (all checks) before returning.
+
+    Returns the folder's Path. Raises DemoFormatError ("write_demo: <argument>: ...") on
+    inconsistent inputs, before anything is written.
+    """
+    root = Path(path)
+    H, W = camera.height, camera.width
+    depth = np.asarray(depth)
+    if depth.ndim != 3:
+        raise DemoFormatError(f"write_demo: depth: shape {list(depth.shape)}, expected [L, H, W]")
+    L = len(depth)
+    _expect("depth", depth, (L, H, W))
+    if set(masks) != set(objects):
+        raise DemoFormatError(f"write_demo: masks: names {sorted(masks)} differ from "
+                              f"objects {sorted(objects)}")
+    masks = {name: _expect(f"masks[{name}]", m, (L, H, W)) for name, m in masks.items()}
+    for name, entry in objects.items():
+        if len(entry) != 3 or not isinstance(entry[1], trimesh.Trimesh):
+            raise DemoFormatError(f"write_demo: objects[{name}]: must be (category, "
+                                  "trimesh mesh, poses [L, 4, 4])")
+        _expect(f"objects[{name}] poses", entry[2], (L, 4, 4))
+    actions = _expect("actions", actions, (L, 4, 4))
+    gripper = _expect("gripper", gripper, (L,))
+    empty_depth = _expect("empty_depth", empty_depth, (H, W))
+    if rgb is not None:
+        rgb = _expect("rgb", rgb, (L, H, W, 3))
+        if rgb.dtype != np.uint8:
+            raise DemoFormatError(f"write_demo: rgb: dtype {rgb.dtype}, expected uint8")
+    annotation_json = annotation.to_json() if isinstance(annotation, Annotation) else annotation
+    # Round-trip through JSON so numpy values are checked exactly as the file will be.
+    parsed = parse_annotation(json.loads(json.dumps(annotation_json, default=_json_default)),
+                              "write_demo: annotation", L)
+    for name in parsed.objects:
+        if name not in objects:
+            raise DemoFormatError(f"write_demo: annotation: objects.{name} is not in objects "
+                                  f"({', '.join(objects)})")
+
+    _clear_previous(root)
+    for folder in (DEPTH_DIR, POSES_DIR, MESHES_DIR):
+        (root / folder).mkdir(parents=True, exist_ok=True)
+    meta = camera.to_json()
+    meta["objects"] = {name: {"category": entry[0], "up_axis": DEFAULT_UP_AXIS,
+                              "front_axis": DEFAULT_FRONT_AXIS}
+                       for name, entry in objects.items()}
+    if task is not None:
+        meta["task"] = task
+    _write_json(root / META_FILE, meta)
+    _write_json(root / ANNOTATION_FILE, annotation_json)
+
+    for t in range(L):
+        _write_png(root / DEPTH_DIR / f"{t:06d}.png", _depth_to_png(depth[t], camera.depth_scale))
+    _write_png(root / EMPTY_DEPTH_FILE, _depth_to_png(empty_depth, camera.depth_scale))
+    if rgb is not None:
+        (root / RGB_DIR).mkdir()
+        for t in range(L):
+            _write_png(root / RGB_DIR / f"{t:06d}.png", np.ascontiguousarray(rgb[t, ..., ::-1]))
+    for name, stack in masks.items():
+        folder = root / MASKS_DIR / name
+        folder.mkdir(parents=True)
+        images = np.where(stack.astype(bool), 255, 0).astype(np.uint8)
+        for t in range(L):
+            _write_png(folder / f"{t:06d}.png", images[t])
+    for name, (_, mesh, poses) in objects.items():
+        np.save(root / POSES_DIR / f"{name}.npy", np.asarray(poses, np.float64))
+        geometry = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces),
+                                   process=False)
+        geometry.export(root / MESHES_DIR / f"{name}.obj", file_type="obj")
+    np.save(root / ACTIONS_FILE, np.asarray(actions, np.float64))
+    np.save(root / GRIPPER_FILE, np.asarray(gripper, np.float64))
+    if validate:
+        load_demo(root)
+    return root
+
+
+__all__ = [
+    "KEYPOINT_TOLERANCE", "RIGIDITY_TOLERANCE", "CameraMeta", "DemoObject", "SourceDemo",
+    "load_canonical_mesh", "load_demo", "write_demo",
+]
