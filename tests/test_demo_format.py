@@ -194,9 +194,9 @@ def test_rewrite_replaces_stale_frames(tmp_path, mug, arrays):
         write(tmp_path / "other", mug, arrays, annotation_dict(mug))
 
 
-def test_y_up_scan_is_converted_to_canonical(demo, good_demo, mug):
-    """A y-up, front -z, off-centre copy of the mug's scan, with poses and clicks in that
-    file frame, loads to the same camera-frame geometry as the canonical version."""
+def write_y_up_copy(demo, mug, center):
+    """Rewrites the demo's mug as a y-up, front -z, off-centre scan, with its poses and
+    clicks in that file frame. Returns canonical_to_file [4, 4]."""
     rotation = mesh_io.canonical_rotation("y", "-z")  # file -> canonical
     canonical_to_file = np.eye(4)
     canonical_to_file[:3, :3] = rotation.T
@@ -219,24 +219,46 @@ def test_y_up_scan_is_converted_to_canonical(demo, good_demo, mug):
                 entry["keypoints"]["points"] = to_file(entry["keypoints"]["points"])
 
     edit_json(demo / "annotation.json", convert)
-    edit_json(demo / "meta.json",
-              lambda m: m["objects"]["mug"].update(up_axis="y", front_axis="-z"))
+    edit_json(demo / "meta.json", lambda m: m["objects"]["mug"].update(
+        up_axis="y", front_axis="-z", center=center))
+    return canonical_to_file
 
+
+def in_camera(source, t):
+    """Every annotated mug point of `source` at frame t in the camera frame, [N, 3]."""
+    entry, pose = source.annotation.objects["mug"], source.objects["mug"].poses[t]
+    points = np.concatenate([entry.gripper_keypoint[None]] + [f.points for f in entry.functionals])
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+@pytest.mark.parametrize("center", ["base", "none"])
+def test_y_up_scan_is_converted_to_canonical(demo, good_demo, mug, center):
+    """The y-up copy loads to the same camera-frame geometry as the canonical original;
+    with "base" it also lands on the same canonical frame (the mug is centred)."""
+    canonical_to_file = write_y_up_copy(demo, mug, center)
     y_up, z_up = load_demo(demo), load_demo(good_demo)
-    np.testing.assert_allclose(y_up.objects["mug"].file_to_canonical,
-                               np.linalg.inv(canonical_to_file), atol=1e-6)
-    a, b = y_up.annotation.objects["mug"], z_up.annotation.objects["mug"]
-    np.testing.assert_allclose(a.gripper_keypoint, b.gripper_keypoint, atol=1e-6)
+    F = y_up.objects["mug"].file_to_canonical
+    np.testing.assert_array_equal(F[:3, :3], np.linalg.inv(canonical_to_file)[:3, :3])
+    if center == "base":
+        np.testing.assert_allclose(F, np.linalg.inv(canonical_to_file), atol=1e-5)
+        np.testing.assert_allclose(y_up.objects["mug"].mesh.bounds, mug.mesh.bounds, atol=1e-5)
+    else:  # rotation only: the file's origin offset stays in the canonical frame
+        np.testing.assert_array_equal(F[:3, 3], 0.0)
     for t in range(L):
-        for fa, fb in zip(a.functionals, b.functionals):
-            camera_a = fa.points @ y_up.objects["mug"].poses[t, :3, :3].T \
-                + y_up.objects["mug"].poses[t, :3, 3]
-            camera_b = fb.points @ z_up.objects["mug"].poses[t, :3, :3].T \
-                + z_up.objects["mug"].poses[t, :3, 3]
-            np.testing.assert_allclose(camera_a, camera_b, atol=1e-6)
-    np.testing.assert_allclose(y_up.objects["mug"].mesh.bounds, mug.mesh.bounds, atol=1e-6)
+        np.testing.assert_allclose(in_camera(y_up, t), in_camera(z_up, t), atol=1e-6)
     # The anchor lies on the cup, whose frame did not change.
-    np.testing.assert_array_equal(a.functionals[2].anchor_points, b.functionals[2].anchor_points)
+    np.testing.assert_array_equal(y_up.annotation.objects["mug"].functionals[2].anchor_points,
+                                  z_up.annotation.objects["mug"].functionals[2].anchor_points)
+
+
+def test_default_center_keeps_a_canonical_mesh(demo, arrays):
+    """Without "center" (load_shape's body-axis rule) a mesh that is canonical already
+    still gets F = identity: the sub-micron section offset is snapped away."""
+    edit_json(demo / "meta.json", lambda m: [o.pop("center") for o in m["objects"].values()])
+    source = load_demo(demo)
+    assert source.objects["mug"].center == "base"
+    np.testing.assert_array_equal(source.objects["mug"].file_to_canonical, np.eye(4))
+    np.testing.assert_array_equal(source.objects["mug"].poses, arrays["poses"]["mug"])
 
 
 # ----------------------------------------------------------------------------- frame counts
@@ -439,6 +461,8 @@ def test_empty_depth_missing(demo):
     (lambda m: m["objects"].pop("cup"),
      r"annotation.json: objects.cup: not an object of meta.json \(it has no pose, mesh or mask\)"),
     (lambda m: m.update(task=3), r"meta.json: task: must be a string"),
+    (lambda m: m["objects"]["cup"].update(center="middle"),
+     r"meta.json: objects.cup.center: 'middle' unknown"),
 ])
 def test_meta_errors(demo, change, match):
     edit_json(demo / "meta.json", change)
@@ -493,6 +517,15 @@ def test_write_demo_accepts_numpy_annotation(tmp_path, mug, arrays):
                                   mug.keypoints["rim_grasp"])
 
 
-def test_mesh_file_is_plain_geometry(good_demo, mug):
+def test_written_files(good_demo, mug):
     loaded = trimesh.load(good_demo / "meshes" / "mug.obj", process=False)
     assert len(loaded.faces) == len(mug.mesh.faces)
+    meta = json.loads((good_demo / "meta.json").read_text())
+    assert meta["objects"]["mug"] == {"category": "mug", "up_axis": "z", "front_axis": "x",
+                                      "center": "none"}
+    # One line per matrix row, so the file stays readable.
+    assert "    [60.0, 0.0, 32.0],\n" in (good_demo / "meta.json").read_text()
+    depth = cv2.imread(str(good_demo / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == np.uint16
+    mask = cv2.imread(str(good_demo / "masks" / "mug" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert mask.dtype == np.uint8 and set(np.unique(mask)) == {0, 255}

@@ -4,8 +4,8 @@ FoundationPose, and what function-aware generation reads.
     demo/
       meta.json            {"intrinsics": [[fx,0,cx],[0,fy,cy],[0,0,1]], "width": W,
                             "height": H, "depth_scale": 0.001, "T_c2b": [[4x4]], "fps": 10,
-                            "objects": {"<name>": {"category": "mug",
-                                                   "up_axis": "z", "front_axis": "x"}},
+                            "objects": {"<name>": {"category": "mug", "up_axis": "z",
+                                        "front_axis": "x", "center": "base"}},
                             "task": "hang_mug"}                 # task optional
       rgb/%06d.png         optional, 8-bit RGB
       depth/%06d.png       uint16, depth_scale metres per unit (millimetres), 0 = no reading
@@ -23,13 +23,22 @@ FoundationPose, and what function-aware generation reads.
 
 Canonical frames. The annotator clicks keypoints on the mesh file and FoundationPose
 tracks the mesh file's frame, but generation works in the object's canonical frame (z
-up, base on z = 0, centred on the body axis, front toward +x; see
-shapes/mesh_io.py). meta.json's `up_axis`/`front_axis` (default "z"/"x") say how the
-file is oriented. The loader calls `mesh_io.load_shape(mesh, up_axis, front_axis)`,
-which rotates the file so up -> +z and front -> +x and then TRANSLATES it so its base
-lies on z = 0 and its body axis (the centre of the cross-section 5% up the height) on
-x = y = 0. That gives the rigid `file_to_canonical` F [4, 4], and everything in a
-SourceDemo is in canonical frames:
+up, base on z = 0, centred on the body axis, front toward +x; see shapes/mesh_io.py).
+meta.json's `up_axis`/`front_axis` (default "z"/"x") say how the file is oriented, and
+`center` (default "base") how its origin is found:
+
+  "base"  mesh_io.load_shape's rule: after the rotation (up -> +z, front -> +x) the mesh
+          is TRANSLATED so its base lies on z = 0 and its body axis on x = y = 0, the
+          body axis being the centre of the bounding box of the cross-section 5% up the
+          height. Right for scans with an arbitrary origin. Note: where a mug's handle
+          reaches that low, the section includes the handle and the "axis" moves toward
+          it (procedural mug seed 1: 7 mm).
+  "bbox"  the same with the xy bounding-box centre as the axis.
+  "none"  rotation only: the file's origin is kept. write_demo writes this, since its
+          meshes are canonical already, so poses and keypoints come back bit for bit.
+
+That gives the rigid `file_to_canonical` F [4, 4], and everything in a SourceDemo is
+in canonical frames:
 
     mesh_canonical = F · mesh_file
     poses_canonical[t] = poses_file[t] @ inv(F)     # so poses·points is unchanged
@@ -37,10 +46,9 @@ SourceDemo is in canonical frames:
 
 No rescale: load_shape gets neither metric_size nor a category, so its scale is exactly
 1 (the same as metric_size = the mesh's own largest extent, without the float round
-trip): a demo mesh is metric already. A mesh that is canonical already (base on z = 0,
-centred as above, with the default "z"/"x") gets F = identity: translations under
-SNAP_TRANSLATION (1 micron; the body-axis section of a marching-cubes mesh is off by
-~5e-9 m) are rounding, and are dropped so poses and keypoints come back bit for bit.
+trip): a demo mesh is metric already. With "z"/"x" a mesh that already satisfies the
+chosen centring gets F = identity: translations under SNAP_TRANSLATION (1 micron; the
+body-axis section of a marching-cubes mesh is off by ~5e-9 m) are rounding, and dropped.
 
 Validation. `load_demo` checks everything before it returns, and raises DemoFormatError
 with one line "<file>: <field>: <problem>" for: a missing file or folder, bad JSON,
@@ -93,7 +101,8 @@ RIGIDITY_TOLERANCE = 1e-4
 # object or in the wrong frame (paper: points are clicked on the mesh in Blender).
 KEYPOINT_TOLERANCE = 0.01
 SNAP_TRANSLATION = 1e-6
-DEFAULT_UP_AXIS, DEFAULT_FRONT_AXIS = "z", "x"
+DEFAULT_UP_AXIS, DEFAULT_FRONT_AXIS, DEFAULT_CENTER = "z", "x", "base"
+CENTERS = ("base", "bbox", "none")
 
 # PIL modes by image kind. PIL reads only the header, so checking all frames is cheap.
 _DEPTH_MODES = ("I;16", "I;16B", "I;16L")
@@ -168,6 +177,7 @@ class DemoObject:
       file_to_canonical: [4, 4] float64 rigid F, mesh-file frame -> canonical frame.
       mesh_path: the mesh file it was read from.
       up_axis, front_axis: the mesh file's up and front directions (meta.json).
+      center: how the canonical origin was found ("base", "bbox" or "none").
     """
 
     name: str
@@ -178,6 +188,7 @@ class DemoObject:
     mesh_path: Path | None = None
     up_axis: str = DEFAULT_UP_AXIS
     front_axis: str = DEFAULT_FRONT_AXIS
+    center: str = DEFAULT_CENTER
 
 
 @dataclasses.dataclass
@@ -389,7 +400,7 @@ def _mesh_path(root: Path, name: str) -> Path:
 
 
 def load_canonical_mesh(path: Path, up_axis: str = DEFAULT_UP_AXIS,
-                        front_axis: str = DEFAULT_FRONT_AXIS
+                        front_axis: str = DEFAULT_FRONT_AXIS, center: str = DEFAULT_CENTER
                         ) -> tuple[trimesh.Trimesh, np.ndarray]:
     """A scanned mesh in its canonical frame, unscaled (module docstring).
 
@@ -397,13 +408,16 @@ def load_canonical_mesh(path: Path, up_axis: str = DEFAULT_UP_AXIS,
       mesh: trimesh, metres, canonical frame.
       file_to_canonical: [4, 4] float64 rigid transform F, file -> canonical.
     """
+    if center not in CENTERS:
+        raise DemoFormatError(f"{path}: center '{center}' unknown; use " + ", ".join(CENTERS))
     try:
-        mesh, info = mesh_io.load_shape(path, up_axis=up_axis, front_axis=front_axis)
+        mesh, info = mesh_io.load_shape(path, up_axis=up_axis, front_axis=front_axis,
+                                        center="bbox" if center == "bbox" else "base")
     except (MeshLoadError, ConfigError) as error:
         raise DemoFormatError(str(error)) from None
     transform = np.array(info.file_to_metric, dtype=np.float64)
     shift = transform[:3, 3].copy()
-    if np.linalg.norm(shift) < SNAP_TRANSLATION:
+    if center == "none" or np.linalg.norm(shift) < SNAP_TRANSLATION:
         transform[:3, 3] = 0.0
         mesh.apply_translation(-shift)
     # The rotation is a signed axis permutation; rounding it makes it exactly orthonormal.
@@ -491,8 +505,12 @@ def _parse_meta_objects(meta: Mapping[str, Any], source: str) -> dict[str, dict]
             mesh_io.canonical_rotation(str(up_axis), str(front_axis))
         except ConfigError as error:
             raise DemoFormatError(f"{source}: {field}.up_axis/front_axis: {error}") from None
+        center = entry.get("center", DEFAULT_CENTER)
+        if center not in CENTERS:
+            raise DemoFormatError(f"{source}: {field}.center: {center!r} unknown; use "
+                                  + ", ".join(CENTERS))
         parsed[name] = {"category": category, "up_axis": str(up_axis),
-                        "front_axis": str(front_axis)}
+                        "front_axis": str(front_axis), "center": center}
     return parsed
 
 
@@ -575,12 +593,12 @@ def load_demo(path: str | os.PathLike,
     for name, entry in meta_objects.items():
         mesh_path = _mesh_path(root, name)
         mesh, file_to_canonical = load_canonical_mesh(mesh_path, entry["up_axis"],
-                                                      entry["front_axis"])
+                                                      entry["front_axis"], entry["center"])
         objects[name] = DemoObject(
             name=name, category=entry["category"], mesh=mesh,
             poses=file_poses[name] @ _invert_rigid(file_to_canonical),
             file_to_canonical=file_to_canonical, mesh_path=mesh_path,
-            up_axis=entry["up_axis"], front_axis=entry["front_axis"])
+            up_axis=entry["up_axis"], front_axis=entry["front_axis"], center=entry["center"])
     annotation = annotation.transformed(
         {name: obj.file_to_canonical for name, obj in objects.items()})
     _check_keypoints(annotation, objects, str(annotation_path))
@@ -602,10 +620,20 @@ def _json_default(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON-serializable")
 
 
+# An innermost list of numbers: "[\n  1.0,\n  2.0\n]" as json.dumps(indent=2) writes it.
+_NUMBER_LIST = re.compile(r"\[\s*(-?[\d.eE+-]+(?:,\s*-?[\d.eE+-]+)*)\s*\]")
+
+
 def _write_json(path: Path, data: Any) -> None:
-    with open(path, "w", encoding="utf-8") as handle:
-        json.dump(data, handle, indent=2, default=_json_default)
-        handle.write("\n")
+    """Indented JSON with each point or matrix row on one line, so a person can read
+    meta.json's K and T_c2b and annotation.json's points."""
+    text = json.dumps(data, indent=2, default=_json_default)
+    compact = _NUMBER_LIST.sub(
+        lambda m: "[" + ", ".join(m.group(1).replace(",", " ").split()) + "]", text)
+    # A string value that looks like a number list must not be rewritten.
+    if json.loads(compact) == json.loads(text):
+        text = compact
+    path.write_text(text + "\n", encoding="utf-8")
 
 
 def _expect(name: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -655,9 +683,9 @@ def write_demo(path: str | os.PathLike, camera: CameraMeta, depth: np.ndarray,
                task: str | None = None, *, validate: bool = True) -> Path:
     """Writes a demo folder (module docstring) that load_demo reads back.
 
-    Meshes are written as given, with up_axis "z" / front_axis "x": pass them in the
-    canonical frame, so the file frame IS the canonical frame and poses and annotation
-    points come back unchanged. Only geometry is written to the .obj (no materials).
+    Meshes are written as given, with up_axis "z", front_axis "x" and center "none":
+    pass them in the canonical frame, so the file frame IS the canonical frame and
+    poses and annotation points come back unchanged. Only geometry is written to the .obj (no materials).
 
     Args:
       path: the folder; created, or an earlier demo in it replaced (see _clear_previous).
@@ -713,8 +741,10 @@ def write_demo(path: str | os.PathLike, camera: CameraMeta, depth: np.ndarray,
     for folder in (DEPTH_DIR, POSES_DIR, MESHES_DIR):
         (root / folder).mkdir(parents=True, exist_ok=True)
     meta = camera.to_json()
+    # "none": the meshes are canonical already; re-centring them by load_shape's
+    # body-axis rule could move them by millimetres (module docstring).
     meta["objects"] = {name: {"category": entry[0], "up_axis": DEFAULT_UP_AXIS,
-                              "front_axis": DEFAULT_FRONT_AXIS}
+                              "front_axis": DEFAULT_FRONT_AXIS, "center": "none"}
                        for name, entry in objects.items()}
     if task is not None:
         meta["task"] = task
