@@ -158,7 +158,8 @@ def test_round_trip(good_demo, mug, arrays):
 
 
 def test_ditto_takes_the_previous_entry(good_demo, mug):
-    entries = load_annotation(good_demo / "annotation.json", num_frames=L).objects["mug"].functionals
+    annotation = load_annotation(good_demo / "annotation.json", num_frames=L)
+    entries = annotation.objects["mug"].functionals
     assert [f.tstamp for f in entries] == [0, 2, 4]
     assert [f.ditto for f in entries] == [False, True, False]
     assert entries[1].mode == "simple"
@@ -339,7 +340,8 @@ def test_gripper_nan_or_negative(demo):
     (lambda d: functionals(d)[2].update(tstamp=L),
      r"objects.mug.functionals\[2\].tstamp: 5 is outside \[0, 4\]"),
     (lambda d: functionals(d)[0].update(tstamp=-1), r"functionals\[0\].tstamp: -1 is outside"),
-    (lambda d: functionals(d)[0].update(tstamp=1.5), r"functionals\[0\].tstamp: must be an integer"),
+    (lambda d: functionals(d)[0].update(tstamp=1.5),
+     r"functionals\[0\].tstamp: must be an integer"),
     (lambda d: functionals(d)[0]["keypoints"].update(mode="affine"),
      r"functionals\[0\].keypoints.mode: unknown mode 'affine'"),
     (lambda d: functionals(d)[0].update(keypoints="ditto"),

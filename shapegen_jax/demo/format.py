@@ -74,6 +74,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import cv2
+import jax
 import numpy as np
 import trimesh
 from PIL import Image
@@ -155,7 +156,7 @@ class CameraMeta:
             raise DemoFormatError(f"{source}: intrinsics: must be [[fx,0,cx],[0,fy,cy],"
                                   f"[0,0,1]] with fx, fy > 0, got {intrinsics.tolist()}")
         T_c2b = _matrix(data, "T_c2b", (4, 4), source)
-        error = float(se3.rigidity_error(T_c2b))
+        error = float(rigidity_errors(T_c2b)[0])
         if not error < RIGIDITY_TOLERANCE:
             raise DemoFormatError(f"{source}: T_c2b: not a rigid transform (rigidity error "
                                   f"{error:.3g} > {RIGIDITY_TOLERANCE:g})")
@@ -266,6 +267,23 @@ class SourceDemo:
 
 
 # ----------------------------------------------------------------------------- small checks
+
+
+# se3.rigidity_error run op by op compiles ~40 small XLA programs per input shape (3 s
+# for a demo). Jitted, and with the batch padded to a multiple of _RIGIDITY_BUCKET with
+# identities, it compiles once per process for every demo of up to that many frames.
+_rigidity_error_jit = jax.jit(se3.rigidity_error)
+_RIGIDITY_BUCKET = 512
+
+
+def rigidity_errors(transforms: np.ndarray) -> np.ndarray:
+    """se3.rigidity_error of transforms [N, 4, 4] -> [N] float (NaN where not finite)."""
+    transforms = np.asarray(transforms, np.float64).reshape(-1, 4, 4)
+    count = len(transforms)
+    padded = -(-max(count, 1) // _RIGIDITY_BUCKET) * _RIGIDITY_BUCKET
+    batch = np.tile(np.eye(4), (padded, 1, 1))
+    batch[:count] = transforms
+    return np.asarray(_rigidity_error_jit(batch), np.float64)[:count]
 
 
 def _matrix(data: Mapping[str, Any], key: str, shape: tuple[int, ...], source: str) -> np.ndarray:
@@ -382,7 +400,7 @@ def _load_transforms(path: Path, count: int, reference: str) -> np.ndarray:
     transforms = _load_array(path, (-1, 4, 4))
     if len(transforms) != count:
         raise DemoFormatError(f"{path}: {len(transforms)} frames, but {reference} has {count}")
-    errors = np.asarray(se3.rigidity_error(transforms))
+    errors = rigidity_errors(transforms)
     if not np.all(errors < RIGIDITY_TOLERANCE):
         t = int(np.argmax(errors))
         raise DemoFormatError(f"{path}: frame {t} is not a rigid transform (rigidity error "
@@ -685,7 +703,8 @@ def write_demo(path: str | os.PathLike, camera: CameraMeta, depth: np.ndarray,
 
     Meshes are written as given, with up_axis "z", front_axis "x" and center "none":
     pass them in the canonical frame, so the file frame IS the canonical frame and
-    poses and annotation points come back unchanged. Only geometry is written to the .obj (no materials).
+    poses and annotation points come back unchanged. Only geometry is written to the
+    .obj (no materials).
 
     Args:
       path: the folder; created, or an earlier demo in it replaced (see _clear_previous).
@@ -778,5 +797,5 @@ def write_demo(path: str | os.PathLike, camera: CameraMeta, depth: np.ndarray,
 
 __all__ = [
     "KEYPOINT_TOLERANCE", "RIGIDITY_TOLERANCE", "CameraMeta", "DemoObject", "SourceDemo",
-    "load_canonical_mesh", "load_demo", "write_demo",
+    "load_canonical_mesh", "load_demo", "rigidity_errors", "write_demo",
 ]
