@@ -299,3 +299,172 @@ def test_pose_rows_roundtrip():
     rows = pose_rows(poses, np.full(4, 0.05))
     assert rows.shape == (4, 10)
     np.testing.assert_allclose(rows_to_poses(rows), poses, atol=1e-5)
+
+
+# ---------------------------------------------------------------- hand-made source demo
+
+from shapegen_jax.generation.pipeline import (GenerateConfig, SourceFrames, Substitution,  # noqa: E402
+                                              composite_chunks, plan_episode)
+
+
+def look_at(eye, target):
+    """Camera -> base, OpenCV axes (z forward, y down)."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    out = np.eye(4)
+    out[:3, :3] = np.stack([x, y, z], 1)
+    out[:3, 3] = eye
+    return out
+
+
+def translation(xyz):
+    out = np.eye(4)
+    out[:3, 3] = xyz
+    return out
+
+
+def make_hand_demo(path, length=6):
+    """A mug on a table, a box-shaped "arm" that descends onto its rim and lifts it.
+    Depth by ray casting (ObjectRenderer), written with write_demo."""
+    from shapegen_jax.demo import CameraMeta, write_demo
+    from shapegen_jax.shapes.procedural import make_shape
+
+    width, height = 212, 120
+    k = np.array([[106.8, 0.0, 105.9], [0.0, 106.8, 59.8], [0.0, 0.0, 1.0]])
+    c2b = look_at([0.95, 0.0, 0.5], [0.48, 0.0, 0.05])
+    b2c = np.linalg.inv(c2b)
+    camera = CameraMeta(intrinsics=k, width=width, height=height, depth_scale=0.001,
+                        T_c2b=c2b, fps=10)
+    shape = make_shape("mug", 0)
+    mug = shape.mesh
+    grasp = shape.keypoints["rim_grasp"]
+    table = trimesh.creation.box(extents=[1.2, 1.2, 0.03])
+    table.apply_translation([0.5, 0.0, -0.015])
+    arm = trimesh.creation.box(extents=[0.03, 0.03, 0.2])
+    arm.apply_translation([0.0, 0.0, 0.11])  # bottom 1 cm above the EE point
+    renderers = [ObjectRenderer(m, k, width, height) for m in (table, mug, arm)]
+    down = np.diag([1.0, -1.0, -1.0])  # EE z pointing down
+    mug_poses, actions, depth, masks = [], [], [], []
+    for t in range(length):
+        lift = max(0, t - 2)
+        mug_base = translation([0.5 + 0.02 * lift, 0.0, 0.03 * lift])
+        ee = np.eye(4)
+        ee[:3, :3] = down
+        ee[:3, 3] = mug_base[:3, :3] @ grasp + mug_base[:3, 3] + [0, 0, 0.02 * max(0, 2 - t)]
+        arm_pose = translation(ee[:3, 3])
+        layers = [renderers[0].render(b2c), renderers[1].render(b2c @ mug_base),
+                  renderers[2].render(b2c @ arm_pose)]
+        stack = np.stack(layers)
+        depth.append(np.where(np.isfinite(stack.min(0)), stack.min(0), 0.0))
+        masks.append((np.argmin(stack, 0) == 1) & np.isfinite(layers[1]))
+        mug_poses.append(b2c @ mug_base)
+        actions.append(ee)
+    empty = renderers[0].render(b2c)
+    annotation = {"objects": {"mug": {
+        "category": "mug", "gripped": True, "gripper_keypoint": grasp.tolist(),
+        "functionals": [
+            {"tstamp": 0, "keypoints": {"mode": "simple", "points": [[0.0, 0.0, 0.0]]}},
+            {"tstamp": length - 2, "keypoints": {"mode": "simple", "points": [
+                shape.keypoints["handle_inner_upper"].tolist()]}}]}},
+        "other_foreground_objects": []}
+    write_demo(path, camera, np.stack(depth), {"mug": np.stack(masks)},
+               {"mug": ("mug", mug, np.stack(mug_poses))}, np.stack(actions),
+               np.full(length, 0.05), np.where(np.isfinite(empty), empty, 0.0), annotation,
+               task="hang_mug")
+    return shape
+
+
+@pytest.fixture(scope="module")
+def hand_demo(tmp_path_factory):
+    from shapegen_jax.demo import load_demo
+
+    path = tmp_path_factory.mktemp("demo") / "hand_demo"
+    shape = make_hand_demo(path)
+    return load_demo(path), shape
+
+
+def identity_substitution(demo, mesh=None, shift=np.zeros(3), factor=1.0):
+    """S_a itself (optionally shifted in its frame or scaled), with exact keypoints."""
+    annotation = demo.annotation.objects["mug"]
+    mesh = (mesh or demo.objects["mug"].mesh).copy()
+    mesh.apply_scale(factor)
+    mesh.apply_translation(shift)
+    return Substitution(object_name="mug", shape_name="self", mesh=mesh,
+                        functional_points=tuple(f.points * factor + shift
+                                                for f in annotation.functionals),
+                        gripper_keypoint=annotation.gripper_keypoint * factor + shift,
+                        scale=factor, scale_factor=factor)
+
+
+def composite_all(demo, sub, plan, config):
+    frames = SourceFrames(demo, "mug")
+    renderer = ObjectRenderer(sub.mesh, demo.camera.intrinsics, demo.camera.width,
+                              demo.camera.height)
+    chunks = list(composite_chunks(frames, renderer, plan.poses, plan.offsets, config))
+    return (np.concatenate([c[1] for c in chunks]), np.concatenate([c[2] for c in chunks]),
+            np.concatenate([c[3] for c in chunks]))
+
+
+@pytest.mark.parametrize("shift", [np.zeros(3), np.array([0.01, -0.02, 0.005])])
+def test_self_substitution_reproduces_source_within_2mm(hand_demo, shift):
+    demo, _ = hand_demo
+    config = GenerateConfig(chunk_frames=4)
+    sub = identity_substitution(demo, shift=shift)
+    plan = plan_episode(demo, sub)
+    # Actions: unchanged (the gripper offset is zero).
+    np.testing.assert_allclose(plan.offsets, 0.0, atol=1e-5)
+    np.testing.assert_allclose(plan.actions, demo.actions, atol=1e-5)
+    composite, points, keep = composite_all(demo, sub, plan, config)
+    source = np.stack([demo.depth(t) for t in range(demo.num_frames)])
+    source = np.where(source > 0, source, np.inf)
+    both = np.isfinite(source) & np.isfinite(composite)
+    assert np.array_equal(np.isfinite(source), np.isfinite(composite))
+    error = np.abs(source[both] - composite[both])
+    assert np.mean(error < 0.002) > 0.998, np.sort(error)[-20:]
+    # The same holds for the back-projected base-frame points, pixel by pixel.
+    k = demo.camera.intrinsics
+    v, u = np.mgrid[:demo.camera.height, :demo.camera.width]
+    z = np.where(np.isfinite(source), source, 0.0)
+    cam = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], -1)
+    base = cam.reshape(len(z), -1, 3) @ demo.camera.T_c2b[:3, :3].T + demo.camera.T_c2b[:3, 3]
+    distance = np.linalg.norm(base - points, axis=-1)[keep]
+    assert np.mean(distance < 0.002) > 0.998
+
+
+def test_gripper_correction_moves_the_arm_pixels(hand_demo):
+    demo, _ = hand_demo
+    config = GenerateConfig(chunk_frames=4)
+    sub = identity_substitution(demo, factor=1.25)  # bigger mug: the rim point moves out
+    plan = plan_episode(demo, sub)
+    assert np.linalg.norm(plan.offsets, axis=1).min() > 0.003
+    np.testing.assert_allclose(plan.actions[:, :3, 3] - demo.actions[:, :3, 3],
+                               plan.offsets @ demo.camera.T_c2b[:3, :3].T, atol=1e-5)
+    nogac = plan_episode(demo, sub, nogac=True)
+    np.testing.assert_allclose(nogac.actions, demo.actions, atol=1e-5)
+    # The arm's 3D points move by the offset: compare the centroid of the arm above the
+    # mug in the source and the composite, frame 0.
+    composite, points, keep = composite_all(demo, sub, plan, config)
+    t = 0
+    frames = SourceFrames(demo, "mug")
+    _, _, src_points, src_keep = next(composite_chunks(
+        frames, None, np.asarray(demo.objects["mug"].poses), np.zeros((demo.num_frames, 3)),
+        config))
+    high = lambda p, k: p[k & (p[:, 2] > 0.15)]  # the arm: above the (scaled) mug
+    moved = high(points[t], keep[t]).mean(0) - high(src_points[t], src_keep[t]).mean(0)
+    expected = demo.camera.T_c2b[:3, :3] @ plan.offsets[t]
+    np.testing.assert_allclose(moved, expected, atol=0.003)
+
+
+def test_nofwa_keeps_identity_alignments(hand_demo):
+    demo, _ = hand_demo
+    sub = identity_substitution(demo, shift=np.array([0.02, 0.0, 0.0]))
+    plan = plan_episode(demo, sub, nofwa=True)
+    np.testing.assert_allclose(plan.alignments, np.tile(np.eye(4), (demo.num_frames, 1, 1)),
+                               atol=1e-6)
+    np.testing.assert_allclose(plan.poses, demo.objects["mug"].poses, atol=1e-5)
+    fwa = plan_episode(demo, sub)
+    np.testing.assert_allclose(fwa.alignments[:, :3, 3], -0.02 * np.eye(3)[0][None].repeat(
+        demo.num_frames, 0), atol=1e-6)

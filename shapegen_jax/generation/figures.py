@@ -1,0 +1,101 @@
+"""The paper's Fig. "Visualization of generated data": point clouds of generated episodes
+beside the source's, as a PNG grid (rows: source, then episodes; columns: frames) and an
+animated GIF of the same rows over time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import zarr  # noqa: E402
+
+MAX_ROWS = 4  # source + this many minus one generated episodes
+COLUMNS = 5
+
+
+def _draw(ax, points: np.ndarray, lo: np.ndarray, hi: np.ndarray, title: str = "") -> None:
+    # Colour by height: the object and the gripper stand out from the table.
+    ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=points[:, 2], s=0.3,
+               cmap="viridis", vmin=lo[2], vmax=hi[2], linewidths=0)
+    centre, radius = (lo + hi) / 2, float(np.max(hi - lo)) / 2
+    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
+        setter(c - radius, c + radius)
+    ax.view_init(elev=25, azim=200)
+    ax.set_axis_off()
+    if title:
+        ax.set_title(title, fontsize=7)
+
+
+def source_clouds(demo, frames, config) -> np.ndarray:
+    """The source episode's own observations (no substitution, same crop and sampling):
+    [len(frames), N, 3]."""
+    from shapegen_jax.generation import sampling
+    from shapegen_jax.generation.observation import composite_frames
+    from shapegen_jax.generation.pipeline import _workspace
+    import jax.numpy as jnp
+
+    box_min, box_max = _workspace(config.workspace)
+    depth = np.stack([demo.depth(t) for t in frames])
+    zeros = np.zeros(depth.shape, bool)
+    _, points, keep = composite_frames(
+        jnp.asarray(depth), jnp.asarray(demo.empty_depth), jnp.asarray(zeros), jnp.asarray(zeros),
+        jnp.full(depth.shape, jnp.inf), jnp.zeros((len(frames), 3)),
+        jnp.asarray(demo.camera.intrinsics, jnp.float32), jnp.asarray(demo.camera.T_c2b,
+                                                                       jnp.float32),
+        box_min, box_max, config.foreground_threshold)
+    points, keep = np.asarray(points), np.asarray(keep)
+    return np.stack([sampling.downsample(p[k], config.num_points, config.sampling,
+                                         config.oversample) for p, k in zip(points, keep)])
+
+
+def episode_figure(demo, zarr_path: Path, first_episode: int, out_dir: Path, config) -> str:
+    """Writes generated.png and generated.gif to out_dir; returns the PNG's name."""
+    root = zarr.open(str(zarr_path), mode="r")
+    ends = root["meta/episode_ends"][:]
+    starts = np.concatenate([[0], ends[:-1]])
+    episodes = list(range(first_episode, len(ends)))[:MAX_ROWS - 1]
+    if not episodes:
+        return ""
+    meta = root.attrs["episodes"]
+    length = int(min(ends[e] - starts[e] for e in episodes))
+    columns = np.linspace(0, length - 1, COLUMNS).round().astype(int)
+    source = source_clouds(demo, columns, config)
+    rows = [("source", source)]
+    for e in episodes:
+        clouds = root["data/point_cloud"][int(starts[e]) + columns]
+        rows.append((f"{meta[e]['shape']} x{meta[e]['scale']:g}", clouds))
+    stacked = np.concatenate([r[1].reshape(-1, 3) for r in rows])
+    lo, hi = np.percentile(stacked, 1, axis=0), np.percentile(stacked, 99, axis=0)
+
+    fig = plt.figure(figsize=(2.2 * COLUMNS, 2.2 * len(rows)))
+    for r, (name, clouds) in enumerate(rows):
+        for c, t in enumerate(columns):
+            ax = fig.add_subplot(len(rows), COLUMNS, r * COLUMNS + c + 1, projection="3d")
+            _draw(ax, clouds[c], lo, hi, f"{name}, t={t}" if c == 0 else f"t={t}")
+    fig.tight_layout()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    png = out_dir / "generated.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    _gif(rows, columns, lo, hi, out_dir / "generated.gif")
+    return png.name
+
+
+def _gif(rows, columns, lo, hi, path: Path) -> None:
+    """One GIF frame per figure column, the rows side by side."""
+    from PIL import Image
+
+    images = []
+    for c in range(len(columns)):
+        fig = plt.figure(figsize=(2.2 * len(rows), 2.4))
+        for r, (name, clouds) in enumerate(rows):
+            ax = fig.add_subplot(1, len(rows), r + 1, projection="3d")
+            _draw(ax, clouds[c], lo, hi, name)
+        fig.canvas.draw()
+        images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3]))
+        plt.close(fig)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=400, loop=0)

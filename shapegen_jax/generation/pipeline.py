@@ -1,0 +1,459 @@
+"""Function-aware generation, the run behind `experiments/generate.py`.
+
+    python experiments/generate.py --demo demos/hang_mug_0 --library libraries/mug \
+        --out generated/hang_mug.zarr
+
+For the source object S_a of the demo (the annotated object of the library's category)
+and every library shape j at the appendix's scales (bounding-box diagonal 0.8, 1.0 and
+1.2 x that of S_a), one episode is generated:
+
+  1. correspondence: lib.plug(S_a), then W_aj of every annotated keypoint and of x_g;
+  2. function-aware alignment: T~ per functional, interpolated; T_j(t) = T^_t T_t T~_t;
+  3. gripper action correction: T^g_t and a_t' (translation by R_c2b t);
+  4. novel observations: z-buffer composite, base frame, crop, N points;
+  5. the episode is appended to the DP3/ManiFlow zarr (writer.py).
+
+Ablations: nofwa (T~ = T^ = I: S_j only scaled, placed at T_t) and nogac (T^g = I).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+
+from shapegen_jax.errors import ShapeGenError
+from shapegen_jax.generation import alignment, gripper, sampling
+from shapegen_jax.generation.observation import ObjectRenderer, composite_frames
+from shapegen_jax.generation.writer import EpisodeWriter
+from shapegen_jax.utils.config_flags import save_json, to_dict
+
+
+class GenerationError(ShapeGenError, ValueError):
+    """Generation cannot run on these inputs: no object of the library's category in the
+    demo, an unknown shape name, a bad scale or workspace box, ..."""
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+    """python experiments/generate.py --demo demos/hang_mug_0 --library libraries/mug"""
+
+    demo: str = ""  # source-demo folder; "": the built-in synthetic demo of `task` (made if missing).
+    task: str = "hang_mug"  # built-in demo's task when demo is "".
+    library: str = ""  # Shape Library folder; "": libraries/<category of the demo's object>.
+    out: str = ""  # output zarr; "": generated/<demo folder name>.zarr.
+    out_dir: str = ""  # metrics, config, figures; "": results/generate_<demo folder name>.
+    append: bool = False  # add episodes to an existing zarr instead of replacing it.
+    object: str = ""  # demo object to substitute; "": the annotated one of the library's category.
+    shapes: tuple[str, ...] = ("all",)  # library shape names or indices; "all": every non-template shape.
+    scales: tuple[float, ...] = (0.8, 1.0, 1.2)  # bbox diagonals relative to S_a's (appendix).
+    include_template: bool = False  # also substitute the library's template shape.
+    num_points: int = 8192  # points per observation (DP3/ManiFlow N).
+    sampling: str = "voxel_fps"  # downsampling: fps (exact), voxel_fps or random.
+    oversample: float = 1.5  # voxel_fps: voxel candidates per output point before FPS.
+    workspace: tuple[float, ...] = ()  # x0,x1,y0,y1,z0,z1 crop box in the base frame; (): none.
+    foreground_threshold: float = 0.01  # depth change (m) vs the empty workspace that is foreground.
+    render_max_faces: int = 0  # decimate S_j above this many faces before ray casting; 0: never.
+    chunk_frames: int = 16  # frames composited per jitted call.
+    max_frames: int = 0  # generate only the first max_frames frames; 0: all.
+    nofwa: bool = False  # ablation "w/o f.w.a.": no function-aware alignment, only scaling.
+    nogac: bool = False  # ablation "w/o g.a.c.": no gripper action correction.
+    action_is_next: bool = True  # zarr action[t] = pose at t+1 (DP3), else the pose at t.
+    figure: bool = True  # write a PNG/GIF of generated point clouds beside the source's.
+    seed: int = 0  # seeds sampling and plugging.
+
+    def demo_name(self) -> str:
+        return Path(self.demo).name if self.demo else f"{self.task}_0"
+
+    def zarr_path(self) -> Path:
+        return Path(self.out or f"generated/{self.demo_name()}.zarr")
+
+    def results_dir(self) -> Path:
+        return Path(self.out_dir or f"results/generate_{self.demo_name()}")
+
+
+# --quick: tiny settings for tests and smoke checks (explicit flags still win).
+QUICK = {
+    "num_points": 1024,
+    "scales": (0.8, 1.2),
+    "max_frames": 40,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Substitution:
+    """What replaces the source object in one episode.
+
+    Attributes:
+      object_name: the demo object that is replaced.
+      shape_name: S_j's name (library name, or anything for tests).
+      mesh: S_j at its scale, metres, S_j's canonical frame.
+      functional_points: per functional, W_aj[P_f] [P_f, 3] in S_j's (scaled) frame.
+      gripper_keypoint: W_aj(x_g) [3], or None when the object is not gripped.
+      scale: relative bbox-diagonal scale (0.8, 1.0, 1.2).
+      scale_factor: the uniform factor applied to the library mesh.
+    """
+
+    object_name: str
+    shape_name: str
+    mesh: trimesh.Trimesh
+    functional_points: tuple[np.ndarray, ...]
+    gripper_keypoint: np.ndarray | None
+    scale: float = 1.0
+    scale_factor: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodePlan:
+    """The per-frame transforms of one episode (all [L, ...] float32 numpy).
+
+    Attributes:
+      keyframes: [F, 4, 4] T~_{t_i}; anchors_keyframes: [F, 4, 4] T^_{t_i}.
+      alignments: [L, 4, 4] T~_t; anchors: [L, 4, 4] T^_t.
+      poses: [L, 4, 4] T_j(t), S_j -> camera.
+      offsets: [L, 3] camera-frame t of T^g_t.
+      actions: [L, 4, 4] corrected a_t' in the base frame.
+    """
+
+    keyframes: np.ndarray
+    anchor_keyframes: np.ndarray
+    alignments: np.ndarray
+    anchors: np.ndarray
+    poses: np.ndarray
+    offsets: np.ndarray
+    actions: np.ndarray
+
+
+def _padded(point_sets: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """[P_f, 3] sets -> padded [F, P, 3] and 0/1 weights [F, P]."""
+    width = max(len(p) for p in point_sets)
+    out = np.zeros((len(point_sets), width, 3), np.float32)
+    weights = np.zeros((len(point_sets), width), np.float32)
+    for i, points in enumerate(point_sets):
+        out[i, :len(points)] = points
+        weights[i, :len(points)] = 1.0
+    return out, weights
+
+
+def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def plan_episode(demo, substitution: Substitution, nofwa: bool = False,
+                 nogac: bool = False) -> EpisodePlan:
+    """Steps 2 and 3: alignments, T_j(t), gripper offsets and corrected actions (jnp,
+    all frames at once)."""
+    name = substitution.object_name
+    source = demo.objects[name]
+    annotation = demo.annotation.objects[name]
+    functionals = annotation.functionals
+    length = demo.num_frames
+    poses_a = jnp.asarray(source.poses, jnp.float32)
+    if not functionals or nofwa:
+        keyframes = np.tile(np.eye(4, dtype=np.float32), (max(len(functionals), 1), 1, 1))
+        anchor_keyframes = keyframes
+        tstamps = [f.tstamp for f in functionals] or [0]
+    else:
+        tstamps = [f.tstamp for f in functionals]
+        points, weights = _padded([f.points for f in functionals])
+        mapped, _ = _padded(substitution.functional_points)
+        rigid = jnp.asarray([f.mode == "rigid" for f in functionals])
+        keyframes = np.asarray(alignment.keyframe_alignments(
+            jnp.asarray(points), jnp.asarray(mapped), jnp.asarray(weights), rigid))
+        anchor_keyframes = _anchor_keyframes(demo, name, functionals, keyframes, points,
+                                             mapped, weights)
+    alignments = alignment.interpolate_alignments(tstamps, keyframes, length)
+    anchors = alignment.interpolate_alignments(tstamps, anchor_keyframes, length)
+    poses_j = alignment.object_poses(poses_a, alignments, anchors)
+    if substitution.gripper_keypoint is None or annotation.gripper_keypoint is None or nogac:
+        offsets = jnp.zeros((length, 3), jnp.float32)
+    else:
+        offsets = gripper.gripper_offsets(
+            poses_a, poses_j, jnp.asarray(annotation.gripper_keypoint, jnp.float32),
+            jnp.asarray(substitution.gripper_keypoint, jnp.float32))
+    actions = gripper.correct_actions(jnp.asarray(demo.actions, jnp.float32), offsets,
+                                      jnp.asarray(demo.camera.T_c2b, jnp.float32))
+    return EpisodePlan(keyframes=np.asarray(keyframes), anchor_keyframes=np.asarray(
+        anchor_keyframes), alignments=np.asarray(alignments), anchors=np.asarray(anchors),
+        poses=np.asarray(poses_j), offsets=np.asarray(offsets), actions=np.asarray(actions))
+
+
+def _anchor_keyframes(demo, name, functionals, keyframes, points, mapped, weights):
+    """T^_{t_i} for functionals with an anchor (identity for the rest). The anchor
+    object is not substituted here, so its points stay where the source had them."""
+    if not any(f.anchor_object for f in functionals):
+        return np.tile(np.eye(4, dtype=np.float32), (len(functionals), 1, 1))
+    anchor_sets = [f.anchor_points if f.anchor_object else np.zeros((1, 3))
+                   for f in functionals]
+    anchor_local, anchor_weights = _padded(anchor_sets)
+    poses = demo.objects[name].poses
+    source_cam, new_cam, anchor_cam = [], [], []
+    for i, f in enumerate(functionals):
+        pose = poses[f.tstamp]
+        source_cam.append(_apply(pose, points[i]))
+        new_cam.append(_apply(pose @ keyframes[i], mapped[i]))
+        anchor_pose = (demo.objects[f.anchor_object].poses[f.tstamp] if f.anchor_object
+                       else np.eye(4))
+        anchor_cam.append(_apply(anchor_pose, anchor_local[i]))
+    anchor_cam = np.asarray(anchor_cam, np.float32)
+    return np.asarray(alignment.anchor_offsets(
+        np.asarray(source_cam, np.float32), np.asarray(new_cam, np.float32), anchor_cam,
+        anchor_cam, weights, anchor_weights, jnp.asarray([bool(f.anchor_object)
+                                                          for f in functionals])))
+
+
+class SourceFrames:
+    """The source episode decoded once and shared by every substitution: depth as
+    uint16 sensor units (exact, half the memory of float32) and the masks to remove
+    (the substituted object) and to keep still (every other object). Memory: one
+    episode, [L, H, W] x (2 + 1 + 1) bytes."""
+
+    def __init__(self, demo, object_name: str, max_frames: int = 0):
+        self.demo = demo
+        self.length = min(demo.num_frames, max_frames) if max_frames else demo.num_frames
+        scale = demo.camera.depth_scale
+        self.depth_units = np.stack([np.round(demo.depth(t) / scale).astype(np.uint16)
+                                     for t in range(self.length)])
+        shape = self.depth_units.shape
+        self.remove = np.zeros(shape, bool)
+        self.keep = np.zeros(shape, bool)
+        for name in demo.objects:
+            target = self.remove if name == object_name else self.keep
+            for t in range(self.length):
+                target[t] |= demo.mask(name, t)
+
+    def depth(self, frames: np.ndarray) -> np.ndarray:
+        """[C] frame indices -> [C, H, W] float32 metres."""
+        return self.depth_units[frames].astype(np.float32) * np.float32(
+            self.demo.camera.depth_scale)
+
+
+def _workspace(box: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    if not box:
+        return np.full(3, -np.inf, np.float32), np.full(3, np.inf, np.float32)
+    if len(box) != 6 or any(box[2 * i] >= box[2 * i + 1] for i in range(3)):
+        raise GenerationError(f"workspace: expected x0,x1,y0,y1,z0,z1 with each min < max, "
+                              f"got {list(box)}")
+    box = np.asarray(box, np.float32)
+    return box[0::2], box[1::2]
+
+
+def composite_chunks(frames: SourceFrames, renderer: ObjectRenderer | None,
+                     poses: np.ndarray, offsets: np.ndarray, config: GenerateConfig,
+                     timings: dict | None = None) -> Iterator[tuple]:
+    """Step 4 up to the crop, chunk by chunk. renderer None: no object is drawn (the
+    source scene, minus the object). Yields (frame indices [C], composite depth
+    [C, H, W], base points [C, H*W, 3], keep [C, H*W]) as numpy arrays."""
+    camera = frames.demo.camera
+    box_min, box_max = _workspace(config.workspace)
+    empty = jnp.asarray(frames.demo.empty_depth, jnp.float32)
+    intrinsics = jnp.asarray(camera.intrinsics, jnp.float32)
+    c2b = jnp.asarray(camera.T_c2b, jnp.float32)
+    timings = timings if timings is not None else {}
+    size = config.chunk_frames
+    for start in range(0, frames.length, size):
+        began = time.perf_counter()
+        real = np.arange(start, min(start + size, frames.length))
+        # Pad the last chunk to the jitted chunk size, so there is one compilation.
+        index = np.concatenate([real, np.full(size - len(real), real[-1])])
+        objects = np.full((size, camera.height, camera.width), np.inf, np.float32)
+        if renderer is not None:
+            for i, t in enumerate(real):
+                objects[i] = renderer.render(poses[t])
+        rendered = time.perf_counter()
+        composite, points, keep = composite_frames(
+            jnp.asarray(frames.depth(index)), empty, jnp.asarray(frames.remove[index]),
+            jnp.asarray(frames.keep[index]), jnp.asarray(objects),
+            jnp.asarray(offsets[index], jnp.float32), intrinsics, c2b, box_min, box_max,
+            config.foreground_threshold)
+        out = (real, np.asarray(composite)[:len(real)], np.asarray(points)[:len(real)],
+               np.asarray(keep)[:len(real)])
+        done = time.perf_counter()
+        timings["render"] = timings.get("render", 0.0) + rendered - began
+        timings["composite"] = timings.get("composite", 0.0) + done - rendered
+        yield out
+
+
+def observe_episode(frames: SourceFrames, renderer: ObjectRenderer | None, plan_poses,
+                    offsets, config: GenerateConfig, timings: dict | None = None,
+                    seed: int = 0) -> np.ndarray:
+    """All observations of an episode: [L, N, 3] float32 base-frame points."""
+    timings = timings if timings is not None else {}
+    out = np.empty((frames.length, config.num_points, 3), np.float32)
+    for real, _, points, keep in composite_chunks(frames, renderer, plan_poses, offsets,
+                                                  config, timings):
+        began = time.perf_counter()
+        for i, t in enumerate(real):
+            out[t] = sampling.downsample(points[i][keep[i]], config.num_points,
+                                         config.sampling, config.oversample, seed + int(t))
+        timings["sample"] = timings.get("sample", 0.0) + time.perf_counter() - began
+    return out
+
+
+def scaled_substitution(plugged, j: int, scale: float, object_name: str,
+                        functionals, gripper_keypoint, mapped: np.ndarray) -> Substitution:
+    """Library shape j scaled so its bbox diagonal is `scale` x that of S_a, uniformly
+    about its canonical origin (which keeps its base on z = 0 and its body axis); the
+    mapped keypoints scale with it. mapped: [M, 3] W_aj of the stacked keypoints
+    (functionals in order, then x_g)."""
+    library = plugged.library
+    record = library.records[j]
+    diagonal_a = float(np.linalg.norm(plugged.record.mesh.extents))
+    factor = scale * diagonal_a / float(np.linalg.norm(record.mesh.extents))
+    mesh = record.mesh.copy()
+    mesh.apply_scale(factor)
+    mapped = mapped * factor
+    sets, at = [], 0
+    for f in functionals:
+        sets.append(mapped[at:at + len(f.points)])
+        at += len(f.points)
+    grip = mapped[at] if gripper_keypoint is not None else None
+    return Substitution(object_name=object_name, shape_name=record.name, mesh=mesh,
+                        functional_points=tuple(sets), gripper_keypoint=grip, scale=scale,
+                        scale_factor=factor)
+
+
+def choose_object(demo, category: str, requested: str = "") -> str:
+    """The annotated demo object to substitute."""
+    annotated = demo.annotation.objects
+    if requested:
+        if requested not in annotated:
+            raise GenerationError(f"{demo.root}: object '{requested}' is not annotated; "
+                                  "annotated: " + ", ".join(annotated))
+        return requested
+    matches = [n for n, o in annotated.items() if o.category == category and o.functionals]
+    if not matches:
+        raise GenerationError(f"{demo.root}: no annotated object of category '{category}' "
+                              "(the library's) with functionals; annotated: "
+                              + ", ".join(f"{n} ({o.category})" for n, o in annotated.items()))
+    gripped = [n for n in matches if annotated[n].gripped]
+    return (gripped or matches)[0]
+
+
+def resolve_shapes(library, names: Sequence[str], include_template: bool) -> list[int]:
+    if list(names) in ([], ["all"]):
+        return list(range(0 if include_template else 1, library.num_shapes))
+    out = []
+    for name in names:
+        try:
+            out.append(library.index(int(name) if str(name).isdigit() else name))
+        except ShapeGenError as error:
+            raise GenerationError(f"shapes: {error}") from None
+    return out
+
+
+def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
+                     config: GenerateConfig, length: int) -> dict:
+    functionals = demo.annotation.objects[substitution.object_name].functionals
+    return {
+        "source_demo": str(demo.root), "object": substitution.object_name,
+        "shape": substitution.shape_name, "scale": substitution.scale,
+        "scale_factor": substitution.scale_factor, "frames": length,
+        "nofwa": config.nofwa, "nogac": config.nogac,
+        "tstamps": [f.tstamp for f in functionals],
+        "modes": [f.mode for f in functionals],
+        "alignments": plan.keyframes.tolist(), "anchor_alignments": plan.anchor_keyframes.tolist(),
+        "gripper_keypoint": (None if substitution.gripper_keypoint is None
+                             else np.asarray(substitution.gripper_keypoint).tolist()),
+        "max_gripper_offset_m": float(np.linalg.norm(plan.offsets, axis=1).max()),
+    }
+
+
+def generate_episodes(demo, plugged, object_name: str, indices: Sequence[int],
+                      scales: Sequence[float], writer: EpisodeWriter, config: GenerateConfig,
+                      frames: SourceFrames | None = None, progress: bool = True) -> dict:
+    """Steps 1-5 for every (shape, scale). Returns timings and per-episode summaries."""
+    annotation = demo.annotation.objects[object_name]
+    functionals = annotation.functionals
+    stacked = [f.points for f in functionals]
+    if annotation.gripper_keypoint is not None:
+        stacked.append(np.asarray(annotation.gripper_keypoint, np.float64)[None])
+    stacked = np.concatenate(stacked, 0)
+    began = time.perf_counter()
+    mapped_all = np.asarray(plugged.map_points(stacked, list(indices)))  # [J, M, 3]
+    timings = {"correspondence": time.perf_counter() - began}
+    frames = frames or SourceFrames(demo, object_name, config.max_frames)
+    timings["decode"] = time.perf_counter() - began - timings["correspondence"]
+    episodes = []
+    for row, j in enumerate(indices):
+        for scale in scales:
+            if scale <= 0:
+                raise GenerationError(f"scales: must be > 0, got {scale}")
+            start = time.perf_counter()
+            sub = scaled_substitution(plugged, j, scale, object_name, functionals,
+                                      annotation.gripper_keypoint, mapped_all[row])
+            plan = plan_episode(demo, sub, config.nofwa, config.nogac)
+            t_plan = time.perf_counter()
+            renderer = ObjectRenderer(sub.mesh, demo.camera.intrinsics, demo.camera.width,
+                                      demo.camera.height, config.render_max_faces)
+            timings["plan"] = timings.get("plan", 0.0) + t_plan - start
+            timings["scene"] = timings.get("scene", 0.0) + time.perf_counter() - t_plan
+            points = observe_episode(frames, renderer, plan.poses, plan.offsets, config,
+                                     timings, seed=config.seed)
+            t_write = time.perf_counter()
+            length = frames.length
+            writer.add_episode(points, plan.actions[:length], demo.gripper[:length],
+                               episode_metadata(demo, sub, plan, config, length))
+            timings["write"] = timings.get("write", 0.0) + time.perf_counter() - t_write
+            episodes.append({"shape": sub.shape_name, "scale": scale,
+                             "seconds": time.perf_counter() - start, "frames": length,
+                             "max_gripper_offset_m": float(np.linalg.norm(plan.offsets,
+                                                                           axis=1).max())})
+            if progress:
+                print(f"  {sub.shape_name} x{scale:g}: {length} frames in "
+                      f"{episodes[-1]['seconds']:.1f} s")
+    return {"timings": timings, "episodes": episodes}
+
+
+def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = False) -> dict:
+    """Loads (or makes) the demo and the library, generates every episode, writes the
+    zarr, metrics.json, config.json and a figure. Returns the metrics."""
+    from shapegen_jax.demo import load_demo
+    from shapegen_jax.generation import builtin
+    from shapegen_jax.library import ShapeLibrary
+
+    out_dir = config.results_dir()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_json(to_dict(config), out_dir / "config.json")
+    began = time.perf_counter()
+    demo_dir = builtin.demo_dir(config, quick=quick, progress=progress)
+    demo = load_demo(demo_dir)
+    categories = sorted({o.category for o in demo.annotation.objects.values() if o.functionals})
+    library_dir = builtin.library_dir(config, categories, quick=quick, progress=progress)
+    library = ShapeLibrary.load(library_dir)
+    demo = load_demo(demo_dir, library_categories=[library.category])
+    object_name = choose_object(demo, library.category, config.object)
+    indices = resolve_shapes(library, config.shapes, config.include_template)
+    t_loaded = time.perf_counter()
+    plugged = library.plug(demo.objects[object_name].mesh, name=f"{object_name}_scan",
+                           progress=progress)
+    t_plugged = time.perf_counter()
+    writer = EpisodeWriter(config.zarr_path(), config.num_points, append=config.append,
+                           action_is_next=config.action_is_next)
+    result = generate_episodes(demo, plugged, object_name, indices, config.scales, writer,
+                               config, progress=progress)
+    seconds_generate = time.perf_counter() - t_plugged
+    frames = sum(e["frames"] for e in result["episodes"])
+    figure = None
+    if config.figure:
+        from shapegen_jax.generation.figures import episode_figure
+        figure = episode_figure(demo, config.zarr_path(), writer.num_episodes - len(
+            result["episodes"]), out_dir, config)
+    metrics = {
+        "demo": str(demo.root), "library": str(library_dir), "object": object_name,
+        "zarr": str(config.zarr_path()), "episodes": len(result["episodes"]),
+        "frames": frames, "num_points": config.num_points, "sampling": config.sampling,
+        "nofwa": config.nofwa, "nogac": config.nogac,
+        "seconds_load": t_loaded - began, "seconds_plug": t_plugged - t_loaded,
+        "seconds_generate": seconds_generate,
+        "fps": frames / max(seconds_generate, 1e-9),
+        "timings": result["timings"], "per_episode": result["episodes"],
+        "figure": figure,
+    }
+    save_json(metrics, out_dir / "metrics.json")
+    return metrics
