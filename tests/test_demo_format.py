@@ -424,7 +424,7 @@ def test_parse_annotation_names_the_source():
 def test_mask_size_differs_from_depth(demo):
     cv2.imwrite(str(demo / "masks" / "cup" / "000001.png"), np.zeros((H // 2, W // 2), np.uint8))
     with pytest.raises(DemoFormatError,
-                       match=r"masks/cup/000001.png: size 32x24 differs from the depth's 64x48"):
+                       match=r"masks/cup/000001.png: size 32x24 differs from the depth size 64x48"):
         load_demo(demo)
 
 
@@ -507,6 +507,10 @@ def test_write_demo_checks_inputs_before_writing(tmp_path, mug, arrays):
     annotation = annotation_dict(mug)
     functionals(annotation)[0]["keypoints"]["mode"] = "affine"
     with pytest.raises(DemoFormatError, match=r"write_demo: annotation: .*unknown mode"):
+        write(tmp_path / "d", mug, arrays, annotation)
+    annotation = annotation_dict(mug)
+    annotation["objects"]["cup"]["category"] = "kettle"
+    with pytest.raises(DemoFormatError, match=r"write_demo: annotation: objects.cup.category"):
         write(tmp_path / "d", mug, arrays, annotation)
     assert not (tmp_path / "d").exists()
 

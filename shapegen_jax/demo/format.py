@@ -358,7 +358,7 @@ def _check_image(path: Path, camera: CameraMeta, modes: tuple[str, ...], what: s
     if kind != "PNG":
         raise DemoFormatError(f"{path}: is {kind}, not a PNG")
     if size != (camera.width, camera.height):
-        raise DemoFormatError(f"{path}: size {size[0]}x{size[1]} differs from the depth's "
+        raise DemoFormatError(f"{path}: size {size[0]}x{size[1]} differs from the depth size "
                               f"{camera.width}x{camera.height} (meta.json width x height)")
     if mode not in modes:
         raise DemoFormatError(f"{path}: must be {what}, got PIL mode {mode}")
@@ -751,10 +751,14 @@ def write_demo(path: str | os.PathLike, camera: CameraMeta, depth: np.ndarray,
     # Round-trip through JSON so numpy values are checked exactly as the file will be.
     parsed = parse_annotation(json.loads(json.dumps(annotation_json, default=_json_default)),
                               "write_demo: annotation", L)
-    for name in parsed.objects:
+    for name, entry in parsed.objects.items():
         if name not in objects:
             raise DemoFormatError(f"write_demo: annotation: objects.{name} is not in objects "
                                   f"({', '.join(objects)})")
+        if entry.category != objects[name][0]:
+            raise DemoFormatError(f"write_demo: annotation: objects.{name}.category "
+                                  f"'{entry.category}' differs from objects[{name}]'s "
+                                  f"'{objects[name][0]}'")
 
     _clear_previous(root)
     for folder in (DEPTH_DIR, POSES_DIR, MESHES_DIR):
