@@ -42,6 +42,7 @@ FINGER_CLEARANCE = 0.012            # open fingers this far from the surface on 
 HANG_CLEARANCE = 0.002              # peg surface to handle surface at the hang
 HANG_DISTANCE = 0.11                # hang point, along the peg from its root (m)
 PEG_EXIT_MARGIN = 0.035             # pre-hang: handle this far past the peg tip
+MAX_STEP = 0.025                    # largest EE translation per frame (m at 10 fps)
 POUR_HEIGHT = 0.05                  # orifice above the static mug's rim at full tilt
 POUR_BELOW_HORIZONTAL = np.deg2rad(30.0)   # direction water leaves at full tilt
 
@@ -107,15 +108,17 @@ class _Path:
              pivot: np.ndarray | None = None) -> None:
         """Moves to target [4, 4] in `frames` frames (scaled); pivot [3] in the EE frame
         is the point whose path is straight (default the TCP)."""
-        n = self._frames(frames)
         shift = W.pose(np.eye(3), np.zeros(3) if pivot is None else pivot)
-        weights = min_jerk(np.arange(1, n + 1) / n)
         start = self.poses[-1] @ shift
         end = np.asarray(target, float) @ shift
-        # se3 runs in float32 under JAX's defaults; re-orthonormalise in float64 after.
-        moved = np.asarray(se3.interpolate(jnp.asarray(np.broadcast_to(start, (n, 4, 4))),
-                                           jnp.asarray(np.broadcast_to(end, (n, 4, 4))),
-                                           jnp.asarray(weights)), float)
+        # Long moves get more frames: min-jerk peaks at 1.875x the mean speed, and the
+        # TCP (and the pivot) stay under MAX_STEP per frame (at time_scale 1).
+        reach = max(np.linalg.norm(end[:3, 3] - start[:3, 3]),
+                    np.linalg.norm(np.asarray(target)[:3, 3] - self.poses[-1][:3, 3]))
+        n = max(self._frames(frames),
+                int(np.ceil(self.time_scale * 1.875 * reach / MAX_STEP)))
+        weights = min_jerk(np.arange(1, n + 1) / n)
+        moved = _interpolate(start, end, weights)
         moved = _orthonormalise(moved) @ W.rigid_inverse(shift)
         moved[-1] = target
         w0 = self.widths[-1]
@@ -131,6 +134,22 @@ class _Path:
     def mark(self, name: str) -> None:
         """Names the current (last) frame."""
         self.events[name] = len(self.poses) - 1
+
+
+_CHUNK = 64    # se3.interpolate runs on fixed-size batches: one trace for every move
+
+
+def _interpolate(start: np.ndarray, end: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """se3.interpolate(start, end, w) for weights [n] -> [n, 4, 4] float64."""
+    pad = -len(weights) % _CHUNK
+    padded = np.concatenate([weights, np.ones(pad)])
+    out = []
+    for chunk in padded.reshape(-1, _CHUNK):
+        out.append(np.asarray(se3.interpolate(
+            jnp.asarray(np.broadcast_to(start, (_CHUNK, 4, 4))),
+            jnp.asarray(np.broadcast_to(end, (_CHUNK, 4, 4))), jnp.asarray(chunk)), float))
+    # se3 runs in float32 under JAX's defaults; re-orthonormalise in float64.
+    return _orthonormalise(np.concatenate(out)[:len(weights)])
 
 
 def _orthonormalise(transforms: np.ndarray) -> np.ndarray:
@@ -410,10 +429,10 @@ def expert_pour(kettle: ProceduralShape, mug: ProceduralShape, rng: np.random.Ge
     attach = _grasp_and_lift(path, start, grasp, open_width, closed)
     path.move(prepour @ grasp, 50)
     path.mark("prepour")
-    path.move(pour @ grasp, 25, pivot=pivot)
+    path.move(pour @ grasp, 40, pivot=pivot)
     path.mark("tilt_deepest")
     path.hold(15)
-    path.move(prepour @ grasp, 20, pivot=pivot)
+    path.move(prepour @ grasp, 30, pivot=pivot)
     path.hold(5)
     return _finish("pour_water", layout, {"kettle": kettle, STATIC_MUG: mug}, "kettle", path,
                    grasp, {"kettle": start, STATIC_MUG: mug_pose}, attach, None)

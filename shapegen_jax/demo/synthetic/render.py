@@ -1,11 +1,12 @@
 """Depth and masks of the tabletop world by ray casting (open3d RaycastingScene).
 
-One frame = the props and the robot (a few hundred triangles, rebuilt per frame: the
-BVH build is cheap at that size) plus each object mesh, cast in the object's own
-canonical frame against a scene built once per mesh. A rigid transform keeps ray
-parameters, and the rays have unit camera z, so every cast returns depth directly and
-the frame is their per-pixel minimum (a z-buffer). This avoids rebuilding the BVH of a
-~220k-face procedural mesh every frame (about 0.13 s) for a ~7 ms cast.
+A frame is a z-buffer of casts that each return depth directly (the rays have unit
+camera z, and a rigid transform of a ray keeps its parameter):
+  - the static props, cast once per World;
+  - the robot (gripper + arm, a few hundred triangles: its BVH is rebuilt per frame);
+  - each object mesh, cast in its own canonical frame against a scene built once per
+    mesh, so a ~220k-face procedural mesh never has its BVH rebuilt (about 0.13 s).
+The robot and objects are cast only over the image box of their bounding boxes.
 """
 
 from __future__ import annotations
@@ -50,11 +51,14 @@ class Frame:
         return {name: self.mask(name) for name in self.names}
 
 
-def _scene_of(meshes: list[trimesh.Trimesh]) -> o3d.t.geometry.RaycastingScene:
+def _scene_of(meshes: list) -> o3d.t.geometry.RaycastingScene:
+    """A scene of meshes (trimesh or (vertices [V, 3], faces [F, 3])); geometry id i is
+    meshes[i]."""
     scene = o3d.t.geometry.RaycastingScene()
     for mesh in meshes:
-        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                            o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+        verts, faces = (mesh.vertices, mesh.faces) if hasattr(mesh, "faces") else mesh
+        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts, np.float32)),
+                            o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)))
     return scene
 
 
@@ -71,24 +75,43 @@ class World:
         self._dirs_c = camera.ray_directions()                    # [H*W, 3]
         self._dirs_b = self._dirs_c @ camera.T_c2b[:3, :3].T     # [H*W, 3]
         self._origin_b = camera.T_c2b[:3, 3]
-        self._prop_meshes = {name: W.union_mesh(prims) for name, prims in layout.props().items()}
+        self._prop_meshes = {name: W.union_triangles(prims)
+                             for name, prims in layout.props().items()}
+        depth, ids = self._cast(_scene_of(list(self._prop_meshes.values())), np.eye(4))
+        self._props_depth = depth
+        labels = np.where(np.isfinite(depth), ids.astype(np.int64), -1)
+        self._props_labels = labels.astype(np.int16)
         # id(mesh) -> (mesh, scene); holding the mesh keeps its id from being reused.
         self._object_scenes: OrderedDict = OrderedDict()
         self._cache_size = cache_size
 
     # ------------------------------------------------------------------ casting
 
-    def _cast(self, scene, T_m2b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rays of every pixel into a scene whose meshes are in frame m (T_m2b [4, 4]).
-        Returns (depth [H*W] float32, inf for none; geometry id [H*W] uint32)."""
+    def _cast(self, scene, T_m2b: np.ndarray, pixels: np.ndarray | slice = slice(None),
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Rays of the chosen pixels (flat indices, or a slice) into a scene whose meshes
+        are in frame m (T_m2b [4, 4]). Returns (depth [P] float32, inf for none;
+        geometry id [P] uint32)."""
         rot, trans = T_m2b[:3, :3], T_m2b[:3, 3]
-        origin_m = rot.T @ (self._origin_b - trans)
-        dirs_m = self._dirs_b @ rot                               # rot^T applied per row
+        dirs_m = self._dirs_b[pixels] @ rot                       # rot^T applied per row
         rays = np.empty((len(dirs_m), 6), np.float32)
-        rays[:, :3] = origin_m
+        rays[:, :3] = rot.T @ (self._origin_b - trans)
         rays[:, 3:] = dirs_m
         hit = scene.cast_rays(o3d.core.Tensor(rays))
         return hit["t_hit"].numpy(), hit["geometry_ids"].numpy()
+
+    def _pixels_of(self, points_b: np.ndarray) -> np.ndarray | slice:
+        """Flat indices of the pixels inside the image box that points [N, 3] (the
+        corners of a bounding box) project into, grown by 2 pixels; all pixels when a
+        point is behind the camera. Casting only these is what keeps frames cheap."""
+        uv, z = self.camera.project(points_b)
+        if not (z > 1e-3).all():
+            return slice(None)
+        w, h = self.camera.width, self.camera.height
+        u0, v0 = np.clip(np.floor(uv.min(0)).astype(int) - 2, 0, [w, h])
+        u1, v1 = np.clip(np.ceil(uv.max(0)).astype(int) + 3, 0, [w, h])
+        rows, cols = np.arange(v0, v1), np.arange(u0, u1)
+        return (rows[:, None] * w + cols[None, :]).reshape(-1)
 
     def _object_scene(self, mesh: trimesh.Trimesh):
         key = id(mesh)
@@ -117,27 +140,34 @@ class World:
           frame: "base" or "camera", the frame the object poses map into.
         Returns: Frame (depth [H, W] float32 m, labels, names).
         """
-        names, meshes = [], []
-        if props:
-            names += list(self._prop_meshes)
-            meshes += list(self._prop_meshes.values())
-        if ee_pose is not None:
-            names.append(ROBOT)
-            meshes.append(W.union_mesh(W.robot_primitives(np.asarray(ee_pose, float), width)))
         n_pix = self.camera.width * self.camera.height
-        depth = np.full(n_pix, np.inf, np.float32)
-        labels = np.full(n_pix, -1, np.int16)
-        if meshes:
-            depth, ids = self._cast(_scene_of(meshes), np.eye(4))
-            labels = np.where(np.isfinite(depth), ids.astype(np.int16), -1).astype(np.int16)
+        names = list(self._prop_meshes) if props else []
+        if props:
+            depth, labels = self._props_depth.copy(), self._props_labels.copy()
+        else:
+            depth = np.full(n_pix, np.inf, np.float32)
+            labels = np.full(n_pix, -1, np.int16)
+        casts = []
+        if ee_pose is not None:
+            verts, faces = W.union_triangles(W.robot_primitives(np.asarray(ee_pose, float),
+                                                                width))
+            casts.append((ROBOT, _scene_of([(verts, faces)]), np.eye(4), verts))
         for name, (mesh, obj_pose) in (objects or {}).items():
             obj_pose = np.asarray(obj_pose, float)
             if frame == "camera":
                 obj_pose = self.camera.T_c2b @ obj_pose
-            t_obj, _ = self._cast(self._object_scene(mesh), obj_pose)
-            closer = t_obj < depth
-            depth = np.where(closer, t_obj, depth)
-            labels[closer] = len(names)
+            corners = trimesh.bounds.corners(mesh.bounds)
+            casts.append((name, self._object_scene(mesh), obj_pose, W.apply(obj_pose, corners)))
+        for name, scene, T_m2b, extent in casts:
+            pixels = self._pixels_of(extent)
+            if not isinstance(pixels, slice) and not len(pixels):
+                names.append(name)          # out of view
+                continue
+            t_hit, _ = self._cast(scene, T_m2b, pixels)
+            closer = t_hit < depth[pixels]
+            index = np.arange(n_pix)[pixels][closer]
+            depth[index] = t_hit[closer]
+            labels[index] = len(names)
             names.append(name)
         far = ~(depth < MAX_DEPTH)
         depth[far] = 0.0

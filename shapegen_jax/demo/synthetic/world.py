@@ -78,10 +78,10 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarr
 
 
 def make_camera(width: int = D435_WIDTH, height: int = D435_HEIGHT,
-                eye=(0.95, 0.0, 0.50), target=(0.48, 0.0, 0.05)) -> Camera:
+                eye=(0.95, 0.0, 0.55), target=(0.45, 0.0, 0.12)) -> Camera:
     """The world's camera: D435 depth intrinsics scaled to width x height, in front of
-    the table, about 44° down onto the workspace (0.65 m from the target, inside the
-    paper's 0.8 m depth cut-off)."""
+    the table, about 41° down onto the workspace (0.66 m from the target, inside the
+    paper's 0.8 m depth cut-off), high enough to keep a lifted kettle in view."""
     sx, sy = width / D435_WIDTH, height / D435_HEIGHT
     # Scaling a pixel grid maps centre coordinates by (c + 0.5) * s - 0.5.
     k = np.array([[D435_FX * sx, 0.0, (D435_CX + 0.5) * sx - 0.5],
@@ -131,6 +131,14 @@ def rot_y(angle: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------- primitives
 
+# Unit templates, transformed per primitive: building trimesh objects per frame would
+# cost more than the ray casting itself.
+_BOX_VERTS = trimesh.creation.box(extents=(1.0, 1.0, 1.0)).vertices.copy()
+_BOX_FACES = trimesh.creation.box(extents=(1.0, 1.0, 1.0)).faces.copy()
+_CYL = trimesh.creation.cylinder(radius=1.0, height=1.0, sections=20)
+_CYL_VERTS = _CYL.vertices + np.array([0.0, 0.0, 0.5])     # z in [0, 1]
+_CYL_FACES = _CYL.faces.copy()
+
 
 @dataclasses.dataclass(frozen=True)
 class Box:
@@ -139,8 +147,12 @@ class Box:
     pose: np.ndarray
     size: np.ndarray
 
+    def triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices [8, 3] in the base frame, faces [12, 3])."""
+        return apply(self.pose, _BOX_VERTS * np.asarray(self.size)), _BOX_FACES
+
     def mesh(self) -> trimesh.Trimesh:
-        return trimesh.creation.box(extents=self.size, transform=self.pose)
+        return trimesh.Trimesh(*self.triangles(), process=False)
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m, negative inside) of base points [N, 3] -> [N]."""
@@ -157,9 +169,20 @@ class Cylinder:
     p1: np.ndarray
     radius: float
 
-    def mesh(self, sections: int = 20) -> trimesh.Trimesh:
-        return trimesh.creation.cylinder(radius=self.radius, sections=sections,
-                                         segment=np.stack([self.p0, self.p1]))
+    def triangles(self) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices [V, 3] in the base frame, faces [F, 3]); 20 sections."""
+        axis = np.asarray(self.p1, float) - self.p0
+        length = np.linalg.norm(axis)
+        z = axis / length
+        helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(helper, z)
+        x /= np.linalg.norm(x)
+        frame = pose(np.stack([x, np.cross(z, x), z], 1), self.p0)
+        scale = np.array([self.radius, self.radius, length])
+        return apply(frame, _CYL_VERTS * scale), _CYL_FACES
+
+    def mesh(self) -> trimesh.Trimesh:
+        return trimesh.Trimesh(*self.triangles(), process=False)
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m, negative inside) of base points [N, 3] -> [N]."""
@@ -178,9 +201,21 @@ def union_sdf(primitives, points: np.ndarray) -> np.ndarray:
     return np.min(np.stack([p.sdf(points) for p in primitives]), axis=0)
 
 
+def union_triangles(primitives) -> tuple[np.ndarray, np.ndarray]:
+    """One triangle soup of the primitives (overlapping, not booleaned: fine for rays).
+    Returns (vertices [V, 3], faces [F, 3])."""
+    verts, faces, offset = [], [], 0
+    for p in primitives:
+        v, f = p.triangles()
+        verts.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
 def union_mesh(primitives) -> trimesh.Trimesh:
-    """One triangle mesh of the primitives (overlapping, not booleaned: fine for rays)."""
-    return trimesh.util.concatenate([p.mesh() for p in primitives])
+    """union_triangles as a trimesh."""
+    return trimesh.Trimesh(*union_triangles(primitives), process=False)
 
 
 # --------------------------------------------------------------------------- props
