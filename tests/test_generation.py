@@ -468,3 +468,31 @@ def test_nofwa_keeps_identity_alignments(hand_demo):
     fwa = plan_episode(demo, sub)
     np.testing.assert_allclose(fwa.alignments[:, :3, 3], -0.02 * np.eye(3)[0][None].repeat(
         demo.num_frames, 0), atol=1e-6)
+
+
+def test_generate_quick_end_to_end(tmp_path):
+    """experiments/generate.py --quick with no other flags: builds a tiny library and the
+    built-in demo itself, writes a DP3-readable zarr, metrics and a figure."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "generate.py"
+    out, out_dir = tmp_path / "q.zarr", tmp_path / "results"
+    result = subprocess.run([sys.executable, str(script), "--quick", "--out", str(out),
+                             "--out_dir", str(out_dir)], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    assert metrics["episodes"] == 4  # 2 library shapes x 2 quick scales
+    root = zarr.open(str(out), mode="r")
+    ends = root["meta/episode_ends"][:]
+    assert len(ends) == 4 and ends[-1] == root["data/point_cloud"].shape[0]
+    assert root["data/point_cloud"].shape[1:] == (1024, 3)
+    assert [e["scale"] for e in root.attrs["episodes"]] == [0.8, 1.2, 0.8, 1.2]
+    assert (out_dir / "generated.png").is_file() and (out_dir / "generated.gif").is_file()
+    # A missing demo given by path is one line on stderr, exit 1.
+    bad = subprocess.run([sys.executable, str(script), "--demo", str(tmp_path / "nope")],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 1 and "MissingInputError" in bad.stderr.strip().splitlines()[-1]

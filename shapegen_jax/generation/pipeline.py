@@ -56,10 +56,11 @@ class GenerateConfig:
     num_points: int = 8192  # points per observation (DP3/ManiFlow N).
     sampling: str = "voxel_fps"  # downsampling: fps (exact), voxel_fps or random.
     oversample: float = 1.5  # voxel_fps: voxel candidates per output point before FPS.
-    workspace: tuple[float, ...] = ()  # x0,x1,y0,y1,z0,z1 crop box in the base frame; (): none.
+    workspace: tuple[float, ...] = (0.0, 1.0, -0.5, 0.5, 0.005, 0.8)  # base-frame crop x0,x1,y0,y1,z0,z1 (m); z0 cuts the table.
     foreground_threshold: float = 0.01  # depth change (m) vs the empty workspace that is foreground.
     render_max_faces: int = 0  # decimate S_j above this many faces before ray casting; 0: never.
     chunk_frames: int = 16  # frames composited per jitted call.
+    workers: int = 0  # processes that downsample (FPS) while the main one composites; 0: none.
     max_frames: int = 0  # generate only the first max_frames frames; 0: all.
     nofwa: bool = False  # ablation "w/o f.w.a.": no function-aware alignment, only scaling.
     nogac: bool = False  # ablation "w/o g.a.c.": no gripper action correction.
@@ -281,17 +282,37 @@ def composite_chunks(frames: SourceFrames, renderer: ObjectRenderer | None,
 
 def observe_episode(frames: SourceFrames, renderer: ObjectRenderer | None, plan_poses,
                     offsets, config: GenerateConfig, timings: dict | None = None,
-                    seed: int = 0) -> np.ndarray:
-    """All observations of an episode: [L, N, 3] float32 base-frame points."""
+                    seed: int = 0, pool: sampling.SamplerPool | None = None) -> np.ndarray:
+    """All observations of an episode: [L, N, 3] float32 base-frame points. With a pool,
+    chunk k+1 is composited while the workers downsample chunk k; at most two chunks are
+    in flight, so memory stays bounded."""
     timings = timings if timings is not None else {}
+    own_pool = pool is None
+    pool = pool or sampling.SamplerPool(0)
     out = np.empty((frames.length, config.num_points, 3), np.float32)
-    for real, _, points, keep in composite_chunks(frames, renderer, plan_poses, offsets,
-                                                  config, timings):
+    pending: list[tuple[int, object]] = []
+
+    def collect(keep_last: int) -> None:
         began = time.perf_counter()
-        for i, t in enumerate(real):
-            out[t] = sampling.downsample(points[i][keep[i]], config.num_points,
-                                         config.sampling, config.oversample, seed + int(t))
-        timings["sample"] = timings.get("sample", 0.0) + time.perf_counter() - began
+        while len(pending) > keep_last:
+            t, future = pending.pop(0)
+            out[t] = future.result()
+        timings["sample_wait"] = timings.get("sample_wait", 0.0) + time.perf_counter() - began
+
+    try:
+        for real, _, points, keep in composite_chunks(frames, renderer, plan_poses, offsets,
+                                                      config, timings):
+            began = time.perf_counter()
+            for i, t in enumerate(real):
+                pending.append((int(t), pool.submit(points[i][keep[i]], config.num_points,
+                                                    config.sampling, config.oversample,
+                                                    seed + int(t))))
+            timings["sample"] = timings.get("sample", 0.0) + time.perf_counter() - began
+            collect(keep_last=config.chunk_frames)
+        collect(keep_last=0)
+    finally:
+        if own_pool:
+            pool.close()
     return out
 
 
@@ -368,6 +389,16 @@ def generate_episodes(demo, plugged, object_name: str, indices: Sequence[int],
                       scales: Sequence[float], writer: EpisodeWriter, config: GenerateConfig,
                       frames: SourceFrames | None = None, progress: bool = True) -> dict:
     """Steps 1-5 for every (shape, scale). Returns timings and per-episode summaries."""
+    pool = sampling.SamplerPool(config.workers)
+    try:
+        return _generate_episodes(demo, plugged, object_name, indices, scales, writer, config,
+                                  frames, progress, pool)
+    finally:
+        pool.close()
+
+
+def _generate_episodes(demo, plugged, object_name, indices, scales, writer, config, frames,
+                       progress, pool) -> dict:
     annotation = demo.annotation.objects[object_name]
     functionals = annotation.functionals
     stacked = [f.points for f in functionals]
@@ -394,7 +425,7 @@ def generate_episodes(demo, plugged, object_name: str, indices: Sequence[int],
             timings["plan"] = timings.get("plan", 0.0) + t_plan - start
             timings["scene"] = timings.get("scene", 0.0) + time.perf_counter() - t_plan
             points = observe_episode(frames, renderer, plan.poses, plan.offsets, config,
-                                     timings, seed=config.seed)
+                                     timings, seed=config.seed, pool=pool)
             t_write = time.perf_counter()
             length = frames.length
             writer.add_episode(points, plan.actions[:length], demo.gripper[:length],

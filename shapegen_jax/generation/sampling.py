@@ -87,3 +87,46 @@ def coverage(points: np.ndarray, sample: np.ndarray) -> dict[str, float]:
     return {"mean_mm": float(distance.mean() * 1e3),
             "p99_mm": float(np.percentile(distance, 99) * 1e3),
             "max_mm": float(distance.max() * 1e3)}
+
+
+def _downsample_job(args) -> np.ndarray:
+    return downsample(*args)
+
+
+class SamplerPool:
+    """Downsampling in worker processes, so FPS (single-threaded, and it holds the GIL)
+    runs on every core while the main process ray-casts and composites the next chunk.
+
+        pool = SamplerPool(workers=2)
+        future = pool.submit(points, count, method, oversample, seed)   # .result() -> [N, 3]
+
+    workers=0 runs in-process (a completed future). Workers are spawned (not forked: the
+    parent runs JAX threads) and import only this module's dependencies and the main
+    script's top level.
+    """
+
+    def __init__(self, workers: int = 0):
+        self.workers = int(workers)
+        self._executor = None
+        if self.workers > 0:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._executor = ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def submit(self, points: np.ndarray, count: int, method: str, oversample: float,
+               seed: int):
+        if self._executor is None:
+            from concurrent.futures import Future
+
+            future = Future()
+            future.set_result(downsample(points, count, method, oversample, seed))
+            return future
+        return self._executor.submit(_downsample_job, (np.ascontiguousarray(points, np.float32),
+                                                       count, method, oversample, seed))
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
