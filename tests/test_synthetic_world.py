@@ -19,7 +19,7 @@ def mug():
 
 @pytest.fixture(scope="module")
 def kettle():
-    return procedural.make_shape("kettle", 1)     # side handle
+    return procedural.make_shape("kettle", 6)     # side handle (the default source)
 
 
 @pytest.fixture(scope="module")
@@ -120,9 +120,9 @@ def test_rim_grasp_puts_the_wall_between_the_fingertips(mug):
     assert -5e-4 < mug.sdf(_finger_samples(grasp, closed)).min() < 5e-4
 
 
-@pytest.mark.parametrize("seed", [0, 1])          # top and side handle
+@pytest.mark.parametrize("seed", [0, 6])          # top and side handle
 def test_kettle_handle_grasp(seed, kettle):
-    shape = kettle if seed == 1 else procedural.make_shape("kettle", seed)
+    shape = kettle if seed == 6 else procedural.make_shape("kettle", seed)
     grasp, open_width, closed = E.kettle_handle_grasp(shape)
     assert 0.0 < closed < open_width
     assert shape.sdf(_finger_samples(grasp, open_width)).min() > 0.0

@@ -28,7 +28,7 @@ from shapegen_jax.utils.config_flags import save_json, to_dict
 WORLD_FILE = "world.json"
 # Source shapes when --object_seed is -1: a mug, and a side-handled kettle (grasped
 # from behind, the common real-world kettle); both from LIBRARY_SEEDS.
-DEFAULT_SEEDS = {"mug": 0, "kettle": 1}
+DEFAULT_SEEDS = {"mug": 0, "kettle": 6}
 
 
 @dataclasses.dataclass(frozen=True)
