@@ -56,7 +56,7 @@ class GenerateConfig:
     num_points: int = 8192  # points per observation (DP3/ManiFlow N).
     sampling: str = "voxel_fps"  # downsampling: fps (exact), voxel_fps or random.
     oversample: float = 1.5  # voxel_fps: voxel candidates per output point before FPS.
-    workspace: tuple[float, ...] = (0.0, 1.0, -0.5, 0.5, 0.005, 0.8)  # base-frame crop x0,x1,y0,y1,z0,z1 (m); z0 cuts the table.
+    workspace: tuple[float, ...] = (0.1, 0.9, -0.4, 0.4, -0.01, 0.8)  # base-frame crop x0,x1,y0,y1,z0,z1 (m).
     foreground_threshold: float = 0.01  # depth change (m) vs the empty workspace that is foreground.
     render_max_faces: int = 0  # decimate S_j above this many faces before ray casting; 0: never.
     chunk_frames: int = 16  # frames composited per jitted call.
