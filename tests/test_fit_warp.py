@@ -1,5 +1,6 @@
 """Warp-training losses and the vmapped, sharded, resumable warp fit."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -78,6 +79,21 @@ def test_point_pair_hand_example():
     np.testing.assert_allclose(float(loss), (2.5 + 0.0) / 2, rtol=1e-6)
 
 
+def test_coverage_zero_on_covered_target_and_finite_gradient():
+    # A lattice of spacing 1: a point shifted by 0.3 stays nearest to its own original.
+    target = jnp.asarray(np.stack(np.meshgrid(*[np.arange(3.0)] * 3), -1).reshape(-1, 3),
+                         jnp.float32)
+    shifted = target + jnp.asarray([0.3, 0.0, 0.0])
+    warped = jnp.concatenate([target, shifted])  # covers every target point exactly
+    assert float(losses.coverage_loss(warped, target)) == 0.0
+    grad = jax.jit(jax.grad(lambda w: losses.coverage_loss(w, target)))(warped)
+    assert np.all(np.isfinite(np.asarray(grad)))
+    np.testing.assert_allclose(float(losses.coverage_loss(shifted, target)), 0.3, rtol=1e-5)
+    # One point too few: the uncovered target point pays its distance to the nearest.
+    partial = float(losses.coverage_loss(target[1:], target))
+    np.testing.assert_allclose(partial, 1.0 / len(target), rtol=1e-5)
+
+
 def test_regularisation_schedules():
     weights = [losses.regularisation_weights(s, 1000, 0.01, 0.005, 0.05)
                for s in (0, 25, 45, 50, 999)]
@@ -132,7 +148,7 @@ def test_vmapped_fit_equals_looped_fits():
     targets, keys = _targets(2), shape_keys(3, 2)
     both = fit_warps(points, sdf, targets, TINY_SDF, keys, TINY, source_counts=counts,
                      progress=False)
-    assert both.losses.shape == (2, 30, 3) and both.totals.shape == (2, 30)
+    assert both.losses.shape == (2, 30, 4) and both.totals.shape == (2, 30)
     assert np.all(np.isfinite(both.losses))
     for k in range(2):
         alone = _fit_one(points, sdf, counts, targets, keys, k)
@@ -141,6 +157,27 @@ def test_vmapped_fit_equals_looped_fits():
                         jax.tree_util.tree_leaves(alone.params)):
             np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[0]), rtol=2e-3,
                                        atol=2e-5)
+
+
+def test_vmapped_fit_with_coverage_equals_looped_fits():
+    config = dataclasses.replace(TINY, coverage_weight=1.0, coverage_points=64)
+    points, sdf, counts = _sources([900, 600])
+    targets, keys = _targets(2), shape_keys(3, 2)
+    rng = np.random.default_rng(5)
+    source_surface = rng.uniform(0.2, 0.8, (2, 300, 3)).astype(np.float32)
+    target_surface = rng.uniform(0.1, 0.9, (2, 200, 3)).astype(np.float32)
+    both = fit_warps(points, sdf, targets, TINY_SDF, keys, config, source_counts=counts,
+                     source_surface=source_surface, target_surface=target_surface,
+                     progress=False)
+    assert np.all(both.losses[:, :, 3] > 0)
+    for k in range(2):
+        alone = fit_warps(points[k:k + 1], sdf[k:k + 1], _slice(targets, k), TINY_SDF,
+                          keys[k:k + 1], config, source_counts=counts[k:k + 1],
+                          source_surface=source_surface[k:k + 1],
+                          target_surface=target_surface[k:k + 1], progress=False)
+        np.testing.assert_allclose(both.losses[k], alone.losses[0], rtol=2e-4, atol=1e-6)
+    with pytest.raises(ConfigError, match="source_surface"):
+        fit_warps(points, sdf, targets, TINY_SDF, keys, config, progress=False)
 
 
 def test_fit_resumes_after_interruption(tmp_path, monkeypatch):

@@ -73,7 +73,7 @@ def test_warp_maps_sphere_onto_bigger_sphere():
                            checkpoint_every=0)
     result = fit_warps(points, source_sdf, target, sdf_model, shape_keys(5, 1), config,
                        progress=False)
-    assert result.losses.shape == (1, 150, 3)
+    assert result.losses.shape == (1, 150, 4)
     assert result.losses[0, -10:, 0].mean() < 0.2 * result.losses[0, 0, 0]
 
     directions = np.random.default_rng(3).normal(size=(1000, 3))

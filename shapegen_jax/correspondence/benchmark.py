@@ -68,7 +68,7 @@ from shapegen_jax.library.library import (LibraryConfig, PluggedShape,  # noqa: 
 from shapegen_jax.shapes import procedural  # noqa: E402
 from shapegen_jax.shapes.sdf_samples import training_samples  # noqa: E402
 from shapegen_jax.shapes.sources import (ShapeRecord, from_path,  # noqa: E402
-                                         procedural_records, resolve_shapes)
+                                         matching_seeds, procedural_records, resolve_shapes)
 from shapegen_jax.training.fit_warp import near_surface  # noqa: E402
 from shapegen_jax.utils.config_flags import save_json, to_dict  # noqa: E402
 
@@ -102,6 +102,7 @@ class CorrespondenceConfig:
     library_first_seed: int = 0  # library shapes use seeds library_first_seed, ... (LIBRARY_SEEDS).
     num_sources: int = 3  # held-out source shapes S_a per category, each plugged once.
     source_first_seed: int = 10000  # sources use seeds source_first_seed, ... (HELDOUT_SEEDS).
+    where: tuple[str, ...] = ("kettle:handle_style=side",)  # category:params filter of its shapes.
     include_template_target: bool = True  # map onto the template S_0 as well.
     num_dense: int = 2000  # parametric GT points per pair (dense correspondence).
     methods: tuple[str, ...] = METHODS  # methods to run (shapegen_paper: see paper_config).
@@ -121,6 +122,16 @@ class CorrespondenceConfig:
 
     def results_dir(self) -> Path:
         return Path(self.out_dir or "results/correspondence")
+
+    def where_of(self, category: str) -> str:
+        """The params filter of `category`'s procedural shapes ("" for none)."""
+        for entry in self.where:
+            name, sep, clause = entry.partition(":")
+            if not sep:
+                raise ConfigError(f"where: expected category:key=value, got '{entry}'")
+            if name == category:
+                return clause
+        return ""
 
     def method_names(self) -> tuple[str, ...]:
         names = tuple(self.methods)
@@ -308,8 +319,9 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
     Returns (pair results, info: library timings, plug seconds and keypoint names,
     figure data of the first pair)."""
     names = config.method_names()
+    where = config.where_of(category)
     library_records = resolve_shapes(category, config.num_library_shapes + 1,
-                                     first_seed=config.library_first_seed)
+                                     first_seed=config.library_first_seed, where=where)
     library, info = _build_library(library_records, config.library, category, config.seed,
                                    progress)
     paper_library = None
@@ -317,8 +329,8 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
         paper_config = paper_library_config(config.library, config.paper, library.records[0])
         paper_library, info["paper"] = _build_library(library_records, paper_config, category,
                                                       config.seed, progress)
-    sources = procedural_records(category, range(config.source_first_seed,
-                                                 config.source_first_seed + config.num_sources))
+    sources = procedural_records(category, matching_seeds(
+        category, config.num_sources, config.source_first_seed, where))
     targets = list(range(0 if config.include_template_target else 1, library.num_shapes))
     prepared = {r.name: PreparedShape(r) for r in library.records}
     results, figure, keypoint_names = [], {}, []

@@ -31,6 +31,7 @@ class TrainLibraryConfig:
     category: str = "mug"  # category of the library.
     num_shapes: int = 5  # library shapes besides the template.
     first_seed: int = 0  # procedural shapes use seeds first_seed .. first_seed + num_shapes.
+    where: str = "auto"  # procedural params filter (key=value,...); auto: DEFAULT_WHERE; "": none.
     mesh_dir: str = ""  # build from these mesh files / part directories instead.
     template: str = ""  # name of the template shape (file stem); "": the first one.
     up_axis: str = "z"  # up axis of the files in mesh_dir ("y" for ShapeNet).
@@ -48,6 +49,12 @@ class TrainLibraryConfig:
 
     def results_dir(self) -> Path:
         return Path(self.out_dir or f"results/train_library_{self.category}")
+
+
+# The default libraries' shape filters: the synthetic kettle tasks hold a side handle
+# from behind, and a translation-only gripper correction cannot carry that grasp to a
+# top handle (a different grasp altogether), so kettle libraries are side-handled.
+DEFAULT_WHERE = {"kettle": "handle_style=side"}
 
 
 # --quick: tiny settings for tests and smoke checks (explicit flags still win).
@@ -79,7 +86,9 @@ def run_train_library(config: TrainLibraryConfig, progress: bool = True) -> dict
     records = resolve_shapes(config.category, config.num_shapes + 1,
                              first_seed=config.first_seed, mesh_dir=config.mesh_dir,
                              up_axis=config.up_axis, front_axis=config.front_axis or None,
-                             metric_size=config.metric_size or None)
+                             metric_size=config.metric_size or None,
+                             where=(DEFAULT_WHERE.get(config.category, "")
+                                    if config.where == "auto" else config.where))
     if config.mesh_dir and len(records) < 2:
         raise ConfigError(f"{config.mesh_dir}: a library needs at least 2 shapes, found "
                           f"{len(records)}")

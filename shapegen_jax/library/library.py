@@ -40,12 +40,12 @@ from shapegen_jax.errors import CheckpointError, ConfigError
 from shapegen_jax.library.composite import (RefineConfig, make_composite_warp,
                                             make_template_warp, to_metric, to_unit)
 from shapegen_jax.shapes.mesh_io import Normalization
-from shapegen_jax.shapes.sdf_samples import SDFSampleConfig, training_samples
+from shapegen_jax.shapes.sdf_samples import SDFSampleConfig, sample_surface, training_samples
 from shapegen_jax.shapes.sources import ShapeLike, ShapeRecord, as_record
 from shapegen_jax.training.fit_sdf import (SDFFitConfig, fit_sdfs, init_sdf_params,
                                            stack_samples)
-from shapegen_jax.training.fit_warp import (WarpFitConfig, fit_warps, init_warp_params,
-                                            near_surface)
+from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, fit_warps,
+                                            init_warp_params, near_surface)
 from shapegen_jax.utils.config_flags import from_dict, to_dict
 
 MANIFEST = "manifest.json"
@@ -60,6 +60,7 @@ class LibraryConfig:
     sdf: SDFFitConfig = SDFFitConfig()
     warp: WarpFitConfig = WarpFitConfig()
     warp_band: float = 0.2  # warp inputs: source samples with |sdf| <= band (paper: 0.2).
+    warp_surface_points: int = 50_000  # surface points per shape drawn from for L_cov.
     refine: RefineConfig = RefineConfig()
 
 
@@ -198,7 +199,9 @@ class ShapeLibrary:
         points, sdf = near_surface(samples.points, samples.sdf, self.config.warp_band)
         result = fit_warps(points[None], sdf[None], _take(self.sdf_params, slice(0, 1)),
                            self.config.sdf.model, shape_key(self.seed, record.name)[None],
-                           self.config.warp, checkpoint_dir=checkpoint_dir, progress=progress,
+                           self.config.warp,
+                           **_surface_pair(record, [self.records[0]], self.config, False),
+                           checkpoint_dir=checkpoint_dir, progress=progress,
                            names=[f"{record.name}->{self.names[0]}"])
         plugged = PluggedShape(library=self, record=record, warp_params=result.params,
                                seconds=time.perf_counter() - began,
@@ -426,10 +429,26 @@ def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], t
     names = [r.name for r in targets]
     result = fit_warps(points, sdf, target_params, config.sdf.model,
                        _stack_keys(seed, [f"{template.name}->{n}" for n in names]),
-                       config.warp, checkpoint_dir=checkpoint_dir, progress=progress,
-                       names=names)
-    metrics = [{"warp_final_sdf": float(result.losses[k, -1, 0]),
-                "warp_final_pw": float(result.losses[k, -1, 1]),
-                "warp_final_pp": float(result.losses[k, -1, 2]),
-                "warp_seconds": result.seconds / len(targets)} for k in range(len(targets))]
+                       config.warp, **_surface_pair(template, targets, config, True),
+                       checkpoint_dir=checkpoint_dir, progress=progress, names=names)
+    metrics = [dict({f"warp_final_{term}": float(result.losses[k, -1, i])
+                     for i, term in enumerate(LOSS_TERMS)},
+                    warp_seconds=result.seconds / len(targets)) for k in range(len(targets))]
     return result.params, metrics
+
+
+def _surface_pair(source: ShapeRecord, targets: Sequence[ShapeRecord], config: LibraryConfig,
+                  shared: bool) -> dict:
+    """fit_warps' source_surface and target_surface keywords for L_cov: points on the
+    unit-cube surfaces, [Ns, 3] (shared) or [1, Ns, 3], and [K, Nt, 3]; none when the
+    warps do not use L_cov."""
+    if config.warp.coverage_weight <= 0:
+        return {}
+
+    def surface(record):
+        return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
+                              orient=False)[0]
+
+    source_surface = surface(source)
+    return {"source_surface": source_surface if shared else source_surface[None],
+            "target_surface": np.stack([surface(r) for r in targets])}

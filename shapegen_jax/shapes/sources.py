@@ -126,9 +126,10 @@ def procedural_records(category: str, seeds: Iterable[int]) -> list[ShapeRecord]
 
 def resolve_shapes(category: str, num_shapes: int, first_seed: int = 0, mesh_dir: str = "",
                    up_axis: str = "z", front_axis: str | None = None,
-                   metric_size: float | None = None) -> list[ShapeRecord]:
+                   metric_size: float | None = None, where: str = "") -> list[ShapeRecord]:
     """The shapes an experiment runs on: the first `num_shapes` of `mesh_dir` if given,
-    else procedural members with seeds first_seed, first_seed + 1, ..."""
+    else procedural members with seeds first_seed, first_seed + 1, ... (only those whose
+    params match `where`, see `matching_seeds`)."""
     if num_shapes <= 0:
         raise ConfigError(f"num_shapes must be positive, got {num_shapes}")
     if mesh_dir:
@@ -136,4 +137,36 @@ def resolve_shapes(category: str, num_shapes: int, first_seed: int = 0, mesh_dir
         return [from_path(p, up_axis=up_axis, front_axis=front_axis, metric_size=metric_size,
                           category=category) for p in paths]
     procedural.family(category)  # unknown categories fail here, with the known ones named
-    return procedural_records(category, range(first_seed, first_seed + num_shapes))
+    return procedural_records(category, matching_seeds(category, num_shapes, first_seed, where))
+
+
+def matching_seeds(category: str, count: int, first_seed: int = 0, where: str = "",
+                   max_scan: int = 1000) -> list[int]:
+    """The first `count` seeds from first_seed on whose params match `where`.
+
+    where: "" (every seed) or "key=value[,key=value]" on procedural.sample_params, e.g.
+      "handle_style=side": a side-handled kettle library, since a gripper trajectory
+      that holds a side handle cannot transfer to a top handle by translation.
+    """
+    if not where:
+        return list(range(first_seed, first_seed + count))
+    wanted = {}
+    for clause in where.split(","):
+        key, sep, value = clause.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"where: expected key=value[,key=value], got '{where}'")
+        wanted[key.strip()] = value.strip()
+    example = procedural.sample_params(category, first_seed)
+    unknown = sorted(set(wanted) - set(example))
+    if unknown:
+        raise ConfigError(f"where: {category} params have no {', '.join(unknown)}; they "
+                          f"have {', '.join(sorted(example))}")
+    seeds = []
+    for seed in range(first_seed, first_seed + max_scan):
+        params = procedural.sample_params(category, seed)
+        if all(str(params[k]) == v for k, v in wanted.items()):
+            seeds.append(seed)
+            if len(seeds) == count:
+                return seeds
+    raise ConfigError(f"where: only {len(seeds)} of seeds {first_seed}..{first_seed + max_scan - 1} "
+                      f"match '{where}' for {category}, {count} needed")

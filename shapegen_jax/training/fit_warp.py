@@ -50,7 +50,7 @@ from shapegen_jax.training.checkpoint import TrainingCheckpointer, chunk_end, fi
 from shapegen_jax.utils.config_flags import to_dict
 
 SHAPES_AXIS = "shapes"
-LOSS_TERMS = ("sdf", "pw", "pp")
+LOSS_TERMS = ("sdf", "pw", "pp", "cov")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +59,8 @@ class WarpFitConfig:
     `losses.py` for how each DIT constant was rescaled)."""
 
     model: WarpModelConfig = WarpModelConfig()  # architecture of every warp.
-    steps: int = 1200  # optimisation steps per warp (paper: 2 epochs of ~5M samples / 8192).
-    batch_size: int = 8192  # samples per warp per step (paper: 8196).
+    steps: int = 350  # optimisation steps per warp (paper: 2 epochs of ~5M samples / 8192).
+    batch_size: int = 2048  # samples per warp per step (paper: 8196).
     learning_rate: float = 5e-4  # initial Adam learning rate (DIT's warper).
     lr_decay_factor: float = 0.5  # the learning rate is multiplied by this at each decay.
     lr_decay_intervals: int = 4  # equal intervals of the run, one decay at each boundary (DIT).
@@ -75,12 +75,14 @@ class WarpFitConfig:
     pointpair_anchors: int = 256  # M: the first M batch points are paired with the rest.
     pointpair_floor: float = 5e-4  # added to pair distances in L_pp (DIT 1e-3 * c).
     ramp_fraction: float = 0.05  # share of the run over which a_pw falls and a_pp rises.
+    coverage_weight: float = 1.0  # weight of L_cov (not in the paper; 0 = the paper's loss).
+    coverage_points: int = 1024  # surface points per side per step for L_cov.
     steps_per_call: int = 50  # steps fused in one jitted lax.scan between progress updates.
     checkpoint_every: int = 500  # steps between orbax checkpoints (0 disables them).
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "steps_per_call", "lr_decay_intervals",
-                     "pointpair_anchors"):
+                     "pointpair_anchors", "coverage_points"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"warp fit config: {name} must be positive, got "
                                   f"{getattr(self, name)}")
@@ -88,6 +90,9 @@ class WarpFitConfig:
             raise ConfigError("warp fit config: batch_size must be at least 2 (point pairs)")
         if self.clamp <= 0:
             raise ConfigError(f"warp fit config: clamp must be positive, got {self.clamp}")
+        if self.coverage_weight < 0:
+            raise ConfigError(f"warp fit config: coverage_weight must be >= 0, got "
+                              f"{self.coverage_weight}")
         for name in ("curriculum_tolerances", "curriculum_sign_weights"):
             if len(getattr(self, name)) != NUM_INTERMEDIATES:
                 raise ConfigError(f"warp fit config: {name} needs {NUM_INTERMEDIATES} "
@@ -157,12 +162,14 @@ def near_surface(points: np.ndarray, sdf: np.ndarray,
 
 
 def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
-    """loss(warp_params, target_params, points [B, 3], source_sdf [B], step) ->
-    (total [], terms [3] = (sdf, pw, pp))."""
+    """loss(warp_params, target_params, points [B, 3], source_sdf [B], step,
+    source_surface [Bs, 3], target_surface [Bt, 3]) -> (total [], terms [4] =
+    (sdf, pw, pp, cov)); the surfaces are only read when coverage_weight > 0."""
     warp_apply = make_warp_model(config.model).apply
     sdf_apply = make_sdf_model(sdf_model).apply
 
-    def loss_fn(warp_params, target_params, points, source_sdf, step):
+    def loss_fn(warp_params, target_params, points, source_sdf, step, source_surface,
+                target_surface):
         warped, levels = warp_apply(warp_params, points)
         if config.curriculum:
             # One SDF call on all four levels: [4 B, 3] -> [4, B].
@@ -182,7 +189,13 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
                                                    config.pointpair_weight,
                                                    config.ramp_fraction)
         total = l_sdf + a_pw * l_pw + a_pp * l_pp
-        return total, jnp.stack([l_sdf, l_pw, l_pp])
+        if config.coverage_weight > 0:
+            l_cov = losses.coverage_loss(warp_apply(warp_params, source_surface)[0],
+                                         target_surface)
+            total = total + config.coverage_weight * l_cov
+        else:
+            l_cov = jnp.zeros(())
+        return total, jnp.stack([l_sdf, l_pw, l_pp, l_cov])
 
     return loss_fn
 
@@ -202,20 +215,30 @@ def _make_train_chunk(config: WarpFitConfig, sdf_model: SDFModelConfig, shared_s
     """A jitted function that runs `steps_per_call` steps for all K warps at once (cached,
     so fits with the same settings and shapes compile once).
 
-    chunk(warp_params, opt_state, target_params, points, source_sdf, counts, data_keys,
-          steps [C]) -> (warp_params, opt_state, terms [K, C, 3], totals [K, C]).
-    points/source_sdf are [N, 3]/[N] when shared_source, else [K, N, 3]/[K, N].
+    chunk(warp_params, opt_state, target_params, points, source_sdf, counts,
+          source_surface, target_surface, data_keys, steps [C])
+      -> (warp_params, opt_state, terms [K, C, 4], totals [K, C]).
+    points/source_sdf/source_surface are [N, 3]/[N]/[Ns, 3] when shared_source, else
+    [K, N, 3]/[K, N]/[K, Ns, 3]; target_surface is [K, Nt, 3].
     """
     loss_fn = _warp_loss(config, sdf_model)
     tx = make_optimizer(config)
 
-    def one_warp(params, opt_state, target_params, points, source_sdf, count, data_key, steps):
+    def one_warp(params, opt_state, target_params, points, source_sdf, count, source_surface,
+                 target_surface, data_key, steps):
         def body(carry, step):
             params, opt_state = carry
-            index = jax.random.randint(jax.random.fold_in(data_key, step),
-                                       (config.batch_size,), 0, count)
+            step_key = jax.random.fold_in(data_key, step)
+            index = jax.random.randint(step_key, (config.batch_size,), 0, count)
+            # Own keys for the coverage draws, so the main batch is the same with L_cov off.
+            source_key, target_key = jax.random.split(jax.random.fold_in(step_key, 1))
+            source_index = jax.random.randint(source_key, (config.coverage_points,), 0,
+                                              source_surface.shape[0])
+            target_index = jax.random.randint(target_key, (config.coverage_points,), 0,
+                                              target_surface.shape[0])
             (total, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                params, target_params, points[index], source_sdf[index], step)
+                params, target_params, points[index], source_sdf[index], step,
+                source_surface[source_index], target_surface[target_index])
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), (terms, total)
 
@@ -223,12 +246,13 @@ def _make_train_chunk(config: WarpFitConfig, sdf_model: SDFModelConfig, shared_s
         return params, opt_state, terms, totals
 
     source_axis = None if shared_source else 0
-    chunk = jax.vmap(one_warp, in_axes=(0, 0, 0, source_axis, source_axis, 0, 0, None))
+    chunk = jax.vmap(one_warp, in_axes=(0, 0, 0, source_axis, source_axis, 0, source_axis, 0,
+                                        0, None))
     stacked, replicated = P(SHAPES_AXIS), P()
     source_spec = replicated if shared_source else stacked
     chunk = _shard_map(chunk, mesh,
                        in_specs=(stacked, stacked, stacked, source_spec, source_spec,
-                                 stacked, stacked, replicated),
+                                 stacked, source_spec, stacked, stacked, replicated),
                        out_specs=(stacked, stacked, stacked, stacked))
     return jax.jit(chunk, donate_argnums=(0, 1))
 
@@ -255,7 +279,7 @@ def _unpad_to_default_device(tree, num: int):
 
 @dataclasses.dataclass
 class WarpFitResult:
-    """params: stacked pytree [K, ...]. losses: [K, steps, 3] unweighted (sdf, pw, pp)
+    """params: stacked pytree [K, ...]. losses: [K, steps, 4] unweighted (sdf, pw, pp, cov)
     terms. totals: [K, steps] weighted total loss. seconds: wall time of the fit."""
 
     params: dict
@@ -267,6 +291,7 @@ class WarpFitResult:
 def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params,
               sdf_model: SDFModelConfig, keys: jax.Array, config: WarpFitConfig,
               source_counts: jax.Array | None = None,
+              source_surface: jax.Array | None = None, target_surface: jax.Array | None = None,
               checkpoint_dir: Path | str | None = None, mesh: Mesh | None = None,
               progress: bool = True, names: list[str] | None = None) -> WarpFitResult:
     """Trains K warps source -> target_k in one vmapped, jitted, sharded loop.
@@ -279,6 +304,9 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
     sdf_model: architecture of the target SDFs.
     keys: [K, 2], one key per warp (`fit_sdf.shape_keys`).
     source_counts: [K] real rows of each per-warp source (padding after them); None: all.
+    source_surface: [Ns, 3] (shared) or [K, Ns, 3] points on the source surface, and
+    target_surface: [K, Nt, 3] points on each target's surface (unit cube of each side),
+      for L_cov; needed when config.coverage_weight > 0, ignored otherwise.
     checkpoint_dir: where orbax checkpoints go; an interrupted fit with the same inputs
       and config resumes from the latest one.
     mesh: a Mesh with a "shapes" axis to shard over; None: all local devices.
@@ -301,6 +329,18 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
     source_counts = np.asarray(source_counts, np.int32)
     chex.assert_shape(source_counts, (num_warps,))
 
+    if config.coverage_weight > 0:
+        if source_surface is None or target_surface is None:
+            raise ConfigError("fit_warps: coverage_weight > 0 needs source_surface and "
+                              "target_surface points")
+        source_surface = np.asarray(source_surface, np.float32)
+        target_surface = np.asarray(target_surface, np.float32)
+        chex.assert_shape(source_surface, ((num_warps,) if not shared else ()) + (None, 3))
+        chex.assert_shape(target_surface, (num_warps, None, 3))
+    else:  # one dummy point each: the loss does not read them
+        source_surface = np.zeros(((num_warps,) if not shared else ()) + (1, 3), np.float32)
+        target_surface = np.zeros((num_warps, 1, 3), np.float32)
+
     mesh = shapes_mesh() if mesh is None else mesh
     num_devices = mesh.shape[SHAPES_AXIS]
     padded = -(-num_warps // num_devices) * num_devices
@@ -313,7 +353,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
                      for leaf in jax.tree_util.tree_leaves(target_sdf_params)]
     run_id = fingerprint(to_dict(config), to_dict(sdf_model), np.asarray(keys),
                          source_counts, source_points[..., :64, :], source_sdf[..., :64],
-                         *target_sample)
+                         source_surface[..., :64, :], target_surface[:, :64], *target_sample)
     checkpointer = TrainingCheckpointer(checkpoint_dir, run_id, config.checkpoint_every)
     start, state = checkpointer.restore_or(state)
 
@@ -325,9 +365,12 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
 
     source_sharding = replicated if shared else stacked
     if not shared:
-        source_points, source_sdf = _pad_stacked((source_points, source_sdf), padded)
+        source_points, source_sdf, source_surface = _pad_stacked(
+            (source_points, source_sdf, source_surface), padded)
     source_points = jax.device_put(source_points, source_sharding)
     source_sdf = jax.device_put(source_sdf, source_sharding)
+    source_surface = jax.device_put(source_surface, source_sharding)
+    target_surface = put_stacked(target_surface)
     state = put_stacked(state)
     target_params = put_stacked(target_sdf_params)
     counts = put_stacked(source_counts)
@@ -344,7 +387,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         steps = jax.device_put(np.arange(step, end, dtype=np.int32), replicated)
         p, o, chunk_terms, chunk_totals = train_chunk(
             state["params"], state["opt_state"], target_params, source_points, source_sdf,
-            counts, data_keys, steps)
+            counts, source_surface, target_surface, data_keys, steps)
         state = {"params": p, "opt_state": o}
         terms[:, step:end] = np.asarray(chunk_terms)[:num_warps]
         totals[:, step:end] = np.asarray(chunk_totals)[:num_warps]

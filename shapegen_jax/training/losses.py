@@ -118,6 +118,28 @@ def point_pair_loss(points: jax.Array, displacement: jax.Array, num_anchors: int
     return jnp.mean(jnp.maximum(stretch / distance - epsilon, 0.0))
 
 
+def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array) -> jax.Array:
+    """L_cov: mean over target surface points of the distance to the nearest warped source
+    surface point, a one-sided Chamfer term (not in the paper; see `fit_warp.py`).
+
+    L_sdf only asks that warped source points land where the target has the same SDF
+    value, so a warp may fold the source surface onto part of the target and leave the
+    rest uncovered (a template rim mapped onto a taller mug's wall: every term is small,
+    the correspondence is off by centimetres). L_cov charges the target points no
+    warped point reaches.
+    warped_source_surface: [Bs, 3] W(x) of source surface points.
+    target_surface: [Bt, 3] target surface points. Returns [].
+    """
+    chex.assert_rank([warped_source_surface, target_surface], 2)
+    # Only the choice of neighbour needs all pairs, and it has no gradient: |a|^2 + |b|^2
+    # - 2 a.b is one matmul, where the difference form would build a [Bt, Bs, 3] array.
+    warped = jax.lax.stop_gradient(warped_source_surface)
+    sq = (jnp.sum(target_surface ** 2, axis=1)[:, None] + jnp.sum(warped ** 2, axis=1)[None]
+          - 2.0 * target_surface @ warped.T)
+    nearest = jnp.argmin(sq, axis=1)  # [Bt]; the gradient flows through the gather
+    return jnp.mean(safe_norm(target_surface - warped_source_surface[nearest]))
+
+
 def regularisation_weights(step: jax.Array, total_steps: int, pointwise_weight: float,
                            pointpair_weight: float,
                            ramp_fraction: float) -> tuple[jax.Array, jax.Array]:
