@@ -22,3 +22,12 @@ class CheckpointError(ShapeGenError):
 class DemoFormatError(ShapeGenError, ValueError):
     """A source-demo folder or its annotation.json cannot be used: a missing file, a
     frame count that disagrees, a non-rigid pose, a bad tstamp or keypoint mode, ..."""
+
+
+class GenerationError(ShapeGenError, ValueError):
+    """Generation cannot run on these inputs: no object of the library's category in the
+    demo, an unknown shape name, a bad scale or workspace box, ..."""
+
+
+class MissingInputError(ShapeGenError, FileNotFoundError):
+    """A demo or library folder that was asked for by path does not exist."""

@@ -5,11 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from shapegen_jax.errors import ShapeGenError
-
-
-class MissingInputError(ShapeGenError, FileNotFoundError):
-    """A demo or library folder that was asked for by path does not exist."""
+from shapegen_jax.errors import MissingInputError
 
 
 QUICK_LIBRARY_ROOT = Path("libraries/quick")
@@ -63,16 +59,17 @@ def library_dir(config, categories, quick: bool = False, progress: bool = True) 
     path = root / category
     if not path.is_dir():
         from shapegen_jax.library.curation import QUICK, TrainLibraryConfig, run_train_library
-        from shapegen_jax.utils.config_flags import _replace_path
+        from shapegen_jax.utils.config_flags import replace_path
 
         if progress:
             print(f"no library at {path}: building it (python experiments/train_library.py "
                   f"--category {category}{' --quick' if quick else ''} --out {path})")
-        train = TrainLibraryConfig(category=category, out=str(path),
-                                   out_dir=str(Path("results") / f"train_library_{category}"
-                                               f"{'_quick' if quick else ''}"))
+        # A quick library's metrics stay beside it: results/ holds full runs only.
+        results = (root / f"{category}_metrics" if quick
+                   else Path("results") / f"train_library_{category}")
+        train = TrainLibraryConfig(category=category, out=str(path), out_dir=str(results))
         if quick:
             for dotted, value in QUICK.items():
-                train = _replace_path(train, dotted, value)
+                train = replace_path(train, dotted, value)
         run_train_library(train, progress=progress)
     return path

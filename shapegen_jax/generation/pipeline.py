@@ -27,16 +27,11 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from shapegen_jax.errors import ShapeGenError
+from shapegen_jax.errors import GenerationError, ShapeGenError
 from shapegen_jax.generation import alignment, gripper, sampling
 from shapegen_jax.generation.observation import ObjectRenderer, composite_frames
 from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.utils.config_flags import save_json, to_dict
-
-
-class GenerationError(ShapeGenError, ValueError):
-    """Generation cannot run on these inputs: no object of the library's category in the
-    demo, an unknown shape name, a bad scale or workspace box, ..."""
 
 
 @dataclasses.dataclass(frozen=True)

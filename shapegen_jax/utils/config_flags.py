@@ -121,11 +121,11 @@ def save_json(data: dict[str, Any], path: Path) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
-def _replace_path(config, dotted: str, value):
+def replace_path(config, dotted: str, value):
     """A copy of nested dataclass `config` with field `a.b.c` set to value."""
     head, _, rest = dotted.partition(".")
     if rest:
-        return dataclasses.replace(config, **{head: _replace_path(getattr(config, head), rest,
+        return dataclasses.replace(config, **{head: replace_path(getattr(config, head), rest,
                                                                   value)})
     return dataclasses.replace(config, **{head: value})
 
@@ -145,5 +145,5 @@ def config_from_flags(cls, quick: dict[str, Any], flag_values: flags.FlagValues 
     if flag_values["quick"].value:
         for dotted, value in quick.items():
             if not flag_values[dotted.replace(".", "_")].present:
-                config = _replace_path(config, dotted, value)
+                config = replace_path(config, dotted, value)
     return config
