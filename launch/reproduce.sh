@@ -12,3 +12,5 @@ $py experiments/fit_sdfs.py --mesh_dir ../shared/meshes/mug --up_axis y --front_
     --num_shapes 3 --out_dir results/fit_sdfs_shapenet_mug
 $py experiments/train_library.py --category mug
 $py experiments/eval_correspondence.py
+$py experiments/make_demo.py --task hang_mug --num_demos 1
+$py experiments/bench_generate.py

@@ -24,9 +24,10 @@ from shapegen_jax.training.fit_warp import (WarpFitConfig, apply_warps, fit_warp
 TINY_SDF = SDFModelConfig(num_levels=4, log2_table_size=10, min_resolution=4,
                           max_resolution=32, hidden_dim=16, num_hidden_layers=1)
 # One config for every fit below, so the jitted step compiles once per shape of K.
+# The paper's loss (no L_cov), which needs no surface points; the coverage test adds it.
 TINY = WarpFitConfig(model=WarpModelConfig(hidden_size=8, steps=4), steps=30, batch_size=128,
                      learning_rate=5e-3, pointpair_anchors=16, steps_per_call=10,
-                     checkpoint_every=10)
+                     checkpoint_every=10, coverage_weight=0.0)
 
 
 # --- losses -------------------------------------------------------------------------

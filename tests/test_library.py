@@ -23,7 +23,9 @@ TINY = LibraryConfig(
                                           max_resolution=32, hidden_dim=16),
                      steps=60, batch_size=512, steps_per_call=30, checkpoint_every=0),
     warp=WarpFitConfig(model=WarpModelConfig(hidden_size=16, steps=4), steps=20,
-                       batch_size=256, steps_per_call=10, checkpoint_every=0))
+                       batch_size=256, steps_per_call=10, checkpoint_every=0,
+                       coverage_points=64),
+    warp_surface_points=4000)
 
 
 def box(size):

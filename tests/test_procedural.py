@@ -370,3 +370,21 @@ def test_shape_pickles(shapes):
     assert copy.mesh.is_watertight
     points = shape.mesh.vertices[::997]
     np.testing.assert_array_equal(copy.sdf(points), shape.sdf(points))
+
+
+def test_matching_seeds_filters_by_params():
+    from shapegen_jax.errors import ConfigError
+    from shapegen_jax.shapes.sources import matching_seeds
+
+    side = matching_seeds("kettle", 3, 0, "handle_style=side")
+    assert len(side) == 3 and side == sorted(side)
+    assert all(procedural.sample_params("kettle", s)["handle_style"] == "side" for s in side)
+    skipped = [s for s in range(side[0], side[-1]) if s not in side]
+    assert all(procedural.sample_params("kettle", s)["handle_style"] != "side" for s in skipped)
+    assert matching_seeds("mug", 3, 5) == [5, 6, 7]
+    with pytest.raises(ConfigError, match="have no colour"):
+        matching_seeds("kettle", 1, 0, "colour=red")
+    with pytest.raises(ConfigError, match="key=value"):
+        matching_seeds("kettle", 1, 0, "handle_style")
+    with pytest.raises(ConfigError, match="match"):
+        matching_seeds("kettle", 2, 0, "handle_style=none", max_scan=20)

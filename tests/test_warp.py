@@ -70,7 +70,7 @@ def test_warp_maps_sphere_onto_bigger_sphere():
     source_sdf = evaluate_sdf(sdf_model, source, points[None])[0]  # f_i(x), the paper's L_sdf
     config = WarpFitConfig(model=WarpModelConfig(hidden_size=16), steps=150, batch_size=512,
                            learning_rate=5e-3, pointpair_anchors=64, steps_per_call=50,
-                           checkpoint_every=0)
+                           checkpoint_every=0, coverage_weight=0.0)
     result = fit_warps(points, source_sdf, target, sdf_model, shape_keys(5, 1), config,
                        progress=False)
     assert result.losses.shape == (1, 150, 4)

@@ -74,6 +74,8 @@ QUICK = {
     "library.warp.steps_per_call": 10,
     "library.warp.model.hidden_size": 16,
     "library.warp.model.steps": 4,
+    "library.warp.coverage_points": 128,
+    "library.warp_surface_points": 5000,
     "figure_points": 500,
 }
 
