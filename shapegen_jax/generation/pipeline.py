@@ -50,7 +50,7 @@ class GenerateConfig:
     include_template: bool = False  # also substitute the library's template shape.
     num_points: int = 8192  # points per observation (DP3/ManiFlow N).
     sampling: str = "voxel_fps"  # downsampling: fps (exact), voxel_fps or random.
-    oversample: float = 1.5  # voxel_fps: voxel candidates per output point before FPS.
+    oversample: float = 1.25  # voxel_fps: voxel candidates per output point before FPS.
     workspace: tuple[float, ...] = (0.1, 0.9, -0.4, 0.4, -0.01, 0.8)  # base-frame crop x0,x1,y0,y1,z0,z1 (m).
     foreground_threshold: float = 0.01  # depth change (m) vs the empty workspace that is foreground.
     render_max_faces: int = 0  # decimate S_j above this many faces before ray casting; 0: never.

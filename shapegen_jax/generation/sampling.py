@@ -31,9 +31,20 @@ def _pad(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray
 
 
 def _fps(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    # kd-tree height 7 measured fastest for 10k-200k inputs and N = 8192.
+    # kd-tree height: measured for N = 8192, 7 is fastest on 30k-200k inputs, 5 on the
+    # ~12-16k voxel candidates (26 vs 35 ms; 3 takes 58 ms).
+    height = 5 if len(points) < 3 * count else 7
     start = int(rng.integers(0, len(points)))
-    return points[fpsample.bucket_fps_kdline_sampling(points, count, h=7, start_idx=start)]
+    return points[fpsample.bucket_fps_kdline_sampling(points, count, h=height,
+                                                      start_idx=start)]
+
+
+def _first_per_cell(keys: np.ndarray, num_cells: int) -> np.ndarray:
+    """Index of one point per occupied cell, in O(M + cells) (np.unique sorts: 3x slower).
+    keys: [M] cell ids in [0, num_cells). Returns [K] point indices, in cell order."""
+    owner = np.full(num_cells, -1, np.int64)
+    owner[keys] = np.arange(len(keys))  # repeated cells: one of their points wins
+    return owner[owner >= 0]
 
 
 def voxel_subsample(points: np.ndarray, target: int, iterations: int = 6) -> np.ndarray:
@@ -49,7 +60,8 @@ def voxel_subsample(points: np.ndarray, target: int, iterations: int = 6) -> np.
         cells = np.floor((points - lo) / size).astype(np.int64)
         dims = cells.max(0) + 1
         keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]  # exact, no hash
-        _, first = np.unique(keys, return_index=True)
+        first = (_first_per_cell(keys, int(np.prod(dims))) if np.prod(dims) <= 50 * len(keys)
+                 else np.unique(keys, return_index=True)[1])
         if len(first) >= target:
             best = points[first]
             if len(first) <= 1.3 * target:
@@ -61,7 +73,7 @@ def voxel_subsample(points: np.ndarray, target: int, iterations: int = 6) -> np.
 
 
 def downsample(points: np.ndarray, count: int, method: str = "voxel_fps",
-               oversample: float = 1.5, seed: int = 0) -> np.ndarray:
+               oversample: float = 1.25, seed: int = 0) -> np.ndarray:
     """points: [M, 3] float32 -> [count, 3] float32."""
     rng = np.random.default_rng(seed)
     points = np.ascontiguousarray(points, np.float32)
