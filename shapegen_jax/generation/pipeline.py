@@ -449,10 +449,14 @@ def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = Fa
     began = time.perf_counter()
     demo_dir = builtin.demo_dir(config, quick=quick, progress=progress)
     demo = load_demo(demo_dir)
-    categories = sorted({o.category for o in demo.annotation.objects.values() if o.functionals})
+    # The gripped object's category first: its library is the default one. Objects of
+    # other categories (pour_water's static mug, an anchor) stay as recorded, so the
+    # library need not have them; choose_object fails if it has none of the demo's.
+    annotated = [o for o in demo.annotation.objects.values() if o.functionals]
+    categories = list(dict.fromkeys(o.category for o in sorted(
+        annotated, key=lambda o: (not o.gripped, o.name))))
     library_dir = builtin.library_dir(config, categories, quick=quick, progress=progress)
     library = ShapeLibrary.load(library_dir)
-    demo = load_demo(demo_dir, library_categories=[library.category])
     object_name = choose_object(demo, library.category, config.object)
     indices = resolve_shapes(library, config.shapes, config.include_template)
     t_loaded = time.perf_counter()
