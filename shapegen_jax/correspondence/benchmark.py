@@ -71,6 +71,7 @@ from shapegen_jax.shapes.sources import (ShapeRecord, from_path,  # noqa: E402
                                          matching_seeds, procedural_records, resolve_shapes)
 from shapegen_jax.training.fit_warp import near_surface  # noqa: E402
 from shapegen_jax.utils.config_flags import save_json, to_dict  # noqa: E402
+from shapegen_jax.visualization.figures import save_figure, set_equal_axes  # noqa: E402
 
 METHODS = ("shapegen", "shapegen_norefine", "uniform_scaling", "cpd", "fpfh_nn")
 PAPER_METHOD = "shapegen_paper"
@@ -525,13 +526,7 @@ def _scatter_panel(ax, surface: np.ndarray, points: np.ndarray | None, colors, t
     if points is not None:
         ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=colors, s=marker_size,
                    depthshade=False, edgecolors="black", linewidths=0.5)
-    lo, hi = surface.min(axis=0), surface.max(axis=0)
-    centre, half = (lo + hi) / 2, (hi - lo).max() / 2 + 1e-9
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_zlim(centre[2] - half, centre[2] + half)
-    ax.set_box_aspect((1, 1, 1))
-    ax.set_axis_off()
+    set_equal_axes(ax, surface)
     ax.set_title(title, fontsize=8)
 
 
@@ -597,12 +592,7 @@ def keypoint_figure(rows: Sequence[dict], kettle: dict | None, num_points: int, 
         part_names = kettle["library"]["part_names"]
         _legend_panel(fig.add_subplot(num_rows, num_cols, base + num_cols), part_names,
                       [tuple(c) for c in part_colors[:len(part_names)]])
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, Path(path))
 
 
 # ----------------------------------------------------------------------------- the run

@@ -13,6 +13,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import zarr  # noqa: E402
 
+from shapegen_jax.visualization.figures import save_figure, set_equal_axes  # noqa: E402
+
 MAX_ROWS = 4  # source + this many minus one generated episodes
 COLUMNS = 5
 
@@ -21,11 +23,8 @@ def _draw(ax, points: np.ndarray, lo: np.ndarray, hi: np.ndarray, title: str = "
     # Colour by height: the object and the gripper stand out from the table.
     ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=points[:, 2], s=0.3,
                cmap="viridis", vmin=lo[2], vmax=hi[2], linewidths=0)
-    centre, radius = (lo + hi) / 2, float(np.max(hi - lo)) / 2
-    for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
-        setter(c - radius, c + radius)
+    set_equal_axes(ax, np.stack([lo, hi]))  # one box for every panel: clouds compare
     ax.view_init(elev=25, azim=200)
-    ax.set_axis_off()
     if title:
         ax.set_title(title, fontsize=7)
 
@@ -76,11 +75,7 @@ def episode_figure(demo, zarr_path: Path, first_episode: int, out_dir: Path, con
         for c, t in enumerate(columns):
             ax = fig.add_subplot(len(rows), COLUMNS, r * COLUMNS + c + 1, projection="3d")
             _draw(ax, clouds[c], lo, hi, f"{name}, t={t}" if c == 0 else f"t={t}")
-    fig.tight_layout()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    png = out_dir / "generated.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    png = save_figure(fig, out_dir / "generated.png")
     _gif(rows, columns, lo, hi, out_dir / "generated.gif")
     return png.name
 

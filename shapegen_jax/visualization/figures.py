@@ -36,7 +36,8 @@ def _face_budget(mesh: trimesh.Trimesh, max_faces: int) -> tuple[np.ndarray, np.
     return mesh.triangles, mesh.face_normals
 
 
-def _set_equal_axes(ax, points: np.ndarray) -> None:
+def set_equal_axes(ax, points: np.ndarray) -> None:
+    """Equal-scale 3D axes around points [N, 3] (a cube, no ticks)."""
     lo, hi = points.min(axis=0), points.max(axis=0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2 + 1e-9
     ax.set_xlim(centre[0] - half, centre[0] + half)
@@ -46,7 +47,8 @@ def _set_equal_axes(ax, points: np.ndarray) -> None:
     ax.set_axis_off()
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Tight layout, write the PNG (folders made), close the figure. Returns the path."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -61,7 +63,7 @@ def draw_mesh(ax, mesh: trimesh.Trimesh, color=(0.55, 0.7, 0.9), max_faces: int 
     shade = 0.35 + 0.65 * np.abs(normals @ (_LIGHT / np.linalg.norm(_LIGHT)))
     colors = np.clip(np.asarray(color)[None] * shade[:, None], 0, 1)
     ax.add_collection3d(Poly3DCollection(triangles, facecolors=colors, edgecolors="none"))
-    _set_equal_axes(ax, mesh.vertices)
+    set_equal_axes(ax, mesh.vertices)
 
 
 def mesh_grid_figure(rows: Sequence[Sequence[trimesh.Trimesh | None]], row_titles: Sequence[str],
@@ -83,7 +85,7 @@ def mesh_grid_figure(rows: Sequence[Sequence[trimesh.Trimesh | None]], row_title
             if j == 0:
                 ax.text2D(-0.1, 0.5, row_titles[i], transform=ax.transAxes, rotation=90,
                           va="center", fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def point_sets_figure(point_sets: Sequence[np.ndarray], colors: Sequence[np.ndarray],
@@ -96,6 +98,6 @@ def point_sets_figure(point_sets: Sequence[np.ndarray], colors: Sequence[np.ndar
         ax.view_init(*view)
         ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=np.clip(color, 0, 1), s=size,
                    depthshade=False, linewidths=0)
-        _set_equal_axes(ax, points)
+        set_equal_axes(ax, points)
         ax.set_title(title, fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
