@@ -403,7 +403,7 @@ def composite_all(demo, sub, plan, config):
     frames = SourceFrames(demo, "mug")
     renderer = ObjectRenderer(sub.mesh, demo.camera.intrinsics, demo.camera.width,
                               demo.camera.height)
-    chunks = list(composite_chunks(frames, renderer, plan.poses, plan.offsets, config))
+    chunks = list(composite_chunks(frames, [(renderer, plan.poses)], plan.offsets, config))
     return (np.concatenate([c[1] for c in chunks]), np.concatenate([c[2] for c in chunks]),
             np.concatenate([c[3] for c in chunks]))
 
@@ -450,8 +450,7 @@ def test_gripper_correction_moves_the_arm_pixels(hand_demo):
     t = 0
     frames = SourceFrames(demo, "mug")
     _, _, src_points, src_keep = next(composite_chunks(
-        frames, None, np.asarray(demo.objects["mug"].poses), np.zeros((demo.num_frames, 3)),
-        config))
+        frames, [], np.zeros((demo.num_frames, 3)), config))
     high = lambda p, k: p[k & (p[:, 2] > 0.15)]  # the arm: above the (scaled) mug
     moved = high(points[t], keep[t]).mean(0) - high(src_points[t], src_keep[t]).mean(0)
     expected = demo.camera.T_c2b[:3, :3] @ plan.offsets[t]
@@ -496,3 +495,84 @@ def test_generate_quick_end_to_end(tmp_path):
     bad = subprocess.run([sys.executable, str(script), "--demo", str(tmp_path / "nope")],
                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 1 and "MissingInputError" in bad.stderr.strip().splitlines()[-1]
+
+
+# ---------------------------------------------------------------- pour_water's anchor
+
+
+@pytest.fixture(scope="module")
+def pour_demo(tmp_path_factory):
+    from shapegen_jax.demo import load_demo
+    from shapegen_jax.demo.synthetic import make_demos
+
+    root = tmp_path_factory.mktemp("pour")
+    return load_demo(make_demos("pour_water", out=str(root), quick=True, progress=False)[0])
+
+
+def exact_substitution(demo, name, factor, anchored_by=None):
+    """demo object `name` itself scaled by factor, its keypoints mapped exactly."""
+    from shapegen_jax.generation.pipeline import mapped_point_sets
+
+    mesh = demo.objects[name].mesh.copy()
+    mesh.apply_scale(factor)
+    sets = [s * factor for s in mapped_point_sets(demo, name, anchored_by)]
+    count = len(demo.annotation.objects[name].functionals)
+    grip = demo.annotation.objects[name].gripper_keypoint
+    return Substitution(object_name=name, shape_name=f"{name}x{factor}", mesh=mesh,
+                        functional_points=tuple(sets[:count]),
+                        gripper_keypoint=None if grip is None or anchored_by else sets[count][0],
+                        scale=factor, scale_factor=factor,
+                        anchor_points=tuple(sets[count:]) if anchored_by else ())
+
+
+def test_substituted_anchor_moves_the_spout_with_the_rim(pour_demo):
+    """A 1.3x static mug stands where the source one stood (bottom centre aligned) and
+    its rim is higher: T^ carries the spout so that its offset from the substituted rim
+    is the source's offset from the source rim."""
+    from shapegen_jax.generation.pipeline import attach_anchor
+
+    demo = pour_demo
+    kettle = exact_substitution(demo, "kettle", 1.0)
+    mug = exact_substitution(demo, "static_mug", 1.3, anchored_by="kettle")
+    plan = plan_episode(demo, attach_anchor(demo, kettle, mug))
+    source = demo.objects["static_mug"].poses
+    bottom = demo.annotation.objects["static_mug"].functionals[0].points[0]
+    np.testing.assert_allclose(_apply(plan.anchor_poses, bottom * 1.3),
+                               _apply(source, bottom), atol=1e-5)
+    functional = demo.annotation.objects["kettle"].functionals[-1]
+    t = functional.tstamp
+    rim_source = _apply(source[t], functional.anchor_points).mean(0)
+    rim_new = _apply(plan.anchor_poses[t], functional.anchor_points * 1.3).mean(0)
+    assert np.linalg.norm(rim_new - rim_source) > 0.01  # the taller mug's rim is higher
+    spout = functional.points.mean(0)
+    np.testing.assert_allclose(_apply(plan.poses[t], spout) - rim_new,
+                               _apply(demo.objects["kettle"].poses[t], spout) - rim_source,
+                               atol=1e-5)
+    # Not substituted, the anchor stays: with S_j = S_a, T^ is the identity.
+    plain = plan_episode(demo, kettle)
+    assert plain.anchor_poses is None
+    np.testing.assert_allclose(plain.anchors, np.tile(np.eye(4), (demo.num_frames, 1, 1)),
+                               atol=1e-5)
+    # nofwa: no alignment of either object.
+    nofwa = plan_episode(demo, attach_anchor(demo, kettle, mug), nofwa=True)
+    np.testing.assert_allclose(nofwa.anchor_poses, source, atol=1e-5)
+    assert [m for m, _ in plan.objects(attach_anchor(demo, kettle, mug))] == [kettle.mesh,
+                                                                              mug.mesh]
+
+
+def test_source_frames_remove_every_substituted_object(pour_demo):
+    demo = pour_demo
+    both = SourceFrames(demo, ["kettle", "static_mug"])
+    one = SourceFrames(demo, "kettle")
+    t = 0
+    mug = demo.mask("static_mug", t)
+    assert mug.any() and both.remove[t][mug].all() and not one.remove[t][mug].any()
+    assert one.keep[t][mug].all() and not both.keep[t].any()
+
+
+def _apply(transform, points):
+    """transform [..., 4, 4] on one point [3] -> [..., 3], or [4, 4] on points [P, 3]."""
+    points = np.asarray(points)
+    if points.ndim == 1:
+        return np.einsum("...ij,j->...i", transform[..., :3, :3], points) + transform[..., :3, 3]
+    return points @ transform[:3, :3].T + transform[:3, 3]

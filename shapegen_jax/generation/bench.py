@@ -25,7 +25,7 @@ from shapegen_jax.generation import sampling
 from shapegen_jax.generation.observation import ObjectRenderer
 from shapegen_jax.generation.pipeline import (GenerateConfig, SourceFrames, choose_object,
                                               composite_chunks, generate_episodes,
-                                              plan_episode, resolve_shapes, scaled_substitution)
+                                              plan_episode, resolve_shapes, substitutions)
 from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.utils.config_flags import save_json, to_dict
 
@@ -72,20 +72,14 @@ def compare_samplers(demo, plugged, object_name, index, config: GenerateConfig,
                      num_frames: int) -> dict:
     """Time (ms per frame) and coverage (mm) of every sampling method on the same
     composited, cropped frames of one episode."""
-    annotation = demo.annotation.objects[object_name]
-    stacked = [f.points for f in annotation.functionals]
-    if annotation.gripper_keypoint is not None:
-        stacked.append(np.asarray(annotation.gripper_keypoint)[None])
-    mapped = np.asarray(plugged.map_points(np.concatenate(stacked), index))
-    sub = scaled_substitution(plugged, index, 1.0, object_name, annotation.functionals,
-                              annotation.gripper_keypoint, mapped)
+    sub = next(substitutions(demo, plugged, object_name, [index], [1.0]))
     plan = plan_episode(demo, sub)
     frames = SourceFrames(demo, object_name, num_frames)
     renderer = ObjectRenderer(sub.mesh, demo.camera.intrinsics, demo.camera.width,
                               demo.camera.height, config.render_max_faces)
     chunk = dataclasses.replace(config, chunk_frames=num_frames)
-    _, _, points, keep = next(composite_chunks(frames, renderer, plan.poses, plan.offsets,
-                                               chunk))
+    _, _, points, keep = next(composite_chunks(frames, [(renderer, plan.poses)],
+                                               plan.offsets, chunk))
     clouds = [p[k] for p, k in zip(points, keep)]
     out = {"input_points_mean": float(np.mean([len(c) for c in clouds]))}
     for method in sampling.METHODS:

@@ -41,6 +41,7 @@ class GenerateConfig:
     demo: str = ""  # source-demo folder; "": the built-in synthetic demo of `task` (made if missing).
     task: str = "hang_mug"  # built-in demo's task when demo is "".
     library: str = ""  # Shape Library folder; "": libraries/<category of the demo's object>.
+    anchor_library: str = ""  # library that substitutes anchor objects (pour_water's static mug); "": libraries/<their category>; "none": keep them as recorded.
     out: str = ""  # output zarr; "": generated/<demo folder name>.zarr.
     out_dir: str = ""  # metrics, config, figures; "": results/generate_<demo folder name>.
     append: bool = False  # add episodes to an existing zarr instead of replacing it.
@@ -93,6 +94,10 @@ class Substitution:
       gripper_keypoint: W_aj(x_g) [3], or None when the object is not gripped.
       scale: relative bbox-diagonal scale (0.8, 1.0, 1.2).
       scale_factor: the uniform factor applied to the library mesh.
+      anchor: the substitution of the anchor object (pour_water's static mug), or None
+        when the anchor object stays as recorded.
+      anchor_points: per functional, W_am of its anchor points [Q_f, 3] in the anchor
+        substitute's (scaled) frame, or None (no anchor, or the anchor is not substituted).
     """
 
     object_name: str
@@ -102,6 +107,8 @@ class Substitution:
     gripper_keypoint: np.ndarray | None
     scale: float = 1.0
     scale_factor: float = 1.0
+    anchor: "Substitution | None" = None
+    anchor_points: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +121,7 @@ class EpisodePlan:
       poses: [L, 4, 4] T_j(t), S_j -> camera.
       offsets: [L, 3] camera-frame t of T^g_t.
       actions: [L, 4, 4] corrected a_t' in the base frame.
+      anchor_poses: [L, 4, 4] the substituted anchor object -> camera, or None.
     """
 
     keyframes: np.ndarray
@@ -123,6 +131,14 @@ class EpisodePlan:
     poses: np.ndarray
     offsets: np.ndarray
     actions: np.ndarray
+    anchor_poses: np.ndarray | None = None
+
+    def objects(self, substitution: "Substitution") -> list[tuple[trimesh.Trimesh, np.ndarray]]:
+        """(mesh, [L, 4, 4] poses -> camera) of every substituted object to draw."""
+        out = [(substitution.mesh, self.poses)]
+        if substitution.anchor is not None and self.anchor_poses is not None:
+            out.append((substitution.anchor.mesh, self.anchor_poses))
+        return out
 
 
 def _padded(point_sets: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -140,29 +156,46 @@ def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ transform[:3, :3].T + transform[:3, 3]
 
 
+def _keyframes(functionals, point_sets, mapped_sets, nofwa: bool):
+    """(tstamps, T~_{t_i} [F, 4, 4]) of one object's functionals; identities when the
+    object has no functionals or under nofwa."""
+    if not functionals or nofwa:
+        count = max(len(functionals), 1)
+        return ([f.tstamp for f in functionals] or [0],
+                np.tile(np.eye(4, dtype=np.float32), (count, 1, 1)))
+    points, weights = _padded(point_sets)
+    mapped, _ = _padded(mapped_sets)
+    rigid = jnp.asarray([f.mode == "rigid" for f in functionals])
+    return [f.tstamp for f in functionals], np.asarray(alignment.keyframe_alignments(
+        jnp.asarray(points), jnp.asarray(mapped), jnp.asarray(weights), rigid))
+
+
 def plan_episode(demo, substitution: Substitution, nofwa: bool = False,
                  nogac: bool = False) -> EpisodePlan:
     """Steps 2 and 3: alignments, T_j(t), gripper offsets and corrected actions (jnp,
-    all frames at once)."""
+    all frames at once). A substituted anchor object is aligned by its own functionals
+    first, so that T^ can aim at where its anchor points now are."""
     name = substitution.object_name
     source = demo.objects[name]
     annotation = demo.annotation.objects[name]
     functionals = annotation.functionals
     length = demo.num_frames
     poses_a = jnp.asarray(source.poses, jnp.float32)
+    tstamps, keyframes = _keyframes(functionals, [f.points for f in functionals],
+                                    substitution.functional_points, nofwa)
+    anchor_poses = None
+    anchor = substitution.anchor
+    if anchor is not None:
+        own = demo.annotation.objects[anchor.object_name].functionals
+        anchor_tstamps, anchor_alignments = _keyframes(
+            own, [f.points for f in own], anchor.functional_points, nofwa)
+        anchor_poses = np.asarray(alignment.object_poses(
+            jnp.asarray(demo.objects[anchor.object_name].poses, jnp.float32),
+            alignment.interpolate_alignments(anchor_tstamps, anchor_alignments, length)))
     if not functionals or nofwa:
-        keyframes = np.tile(np.eye(4, dtype=np.float32), (max(len(functionals), 1), 1, 1))
         anchor_keyframes = keyframes
-        tstamps = [f.tstamp for f in functionals] or [0]
     else:
-        tstamps = [f.tstamp for f in functionals]
-        points, weights = _padded([f.points for f in functionals])
-        mapped, _ = _padded(substitution.functional_points)
-        rigid = jnp.asarray([f.mode == "rigid" for f in functionals])
-        keyframes = np.asarray(alignment.keyframe_alignments(
-            jnp.asarray(points), jnp.asarray(mapped), jnp.asarray(weights), rigid))
-        anchor_keyframes = _anchor_keyframes(demo, name, functionals, keyframes, points,
-                                             mapped, weights)
+        anchor_keyframes = _anchor_keyframes(demo, substitution, keyframes, anchor_poses)
     alignments = alignment.interpolate_alignments(tstamps, keyframes, length)
     anchors = alignment.interpolate_alignments(tstamps, anchor_keyframes, length)
     poses_j = alignment.object_poses(poses_a, alignments, anchors)
@@ -176,41 +209,60 @@ def plan_episode(demo, substitution: Substitution, nofwa: bool = False,
                                       jnp.asarray(demo.camera.T_c2b, jnp.float32))
     return EpisodePlan(keyframes=np.asarray(keyframes), anchor_keyframes=np.asarray(
         anchor_keyframes), alignments=np.asarray(alignments), anchors=np.asarray(anchors),
-        poses=np.asarray(poses_j), offsets=np.asarray(offsets), actions=np.asarray(actions))
+        poses=np.asarray(poses_j), offsets=np.asarray(offsets), actions=np.asarray(actions),
+        anchor_poses=anchor_poses)
 
 
-def _anchor_keyframes(demo, name, functionals, keyframes, points, mapped, weights):
-    """T^_{t_i} for functionals with an anchor (identity for the rest). The anchor
-    object is not substituted here, so its points stay where the source had them."""
+def _anchor_keyframes(demo, substitution: Substitution, keyframes: np.ndarray,
+                      anchor_poses: np.ndarray | None) -> np.ndarray:
+    """T^_{t_i} [F, 4, 4] for functionals with an anchor (identity for the rest).
+
+    The anchor points sit in camera space where the source had them, or, when the
+    anchor object is substituted (anchor_poses [L, 4, 4]), at T_m(t_i) W_am[Q]."""
+    name = substitution.object_name
+    functionals = demo.annotation.objects[name].functionals
     if not any(f.anchor_object for f in functionals):
         return np.tile(np.eye(4, dtype=np.float32), (len(functionals), 1, 1))
-    anchor_sets = [f.anchor_points if f.anchor_object else np.zeros((1, 3))
-                   for f in functionals]
-    anchor_local, anchor_weights = _padded(anchor_sets)
+    points, weights = _padded([f.points for f in functionals])
+    mapped, _ = _padded(substitution.functional_points)
+    substituted = substitution.anchor is not None and anchor_poses is not None
+    placeholder = np.zeros((1, 3))
+    anchor_local, anchor_weights = _padded(
+        [f.anchor_points if f.anchor_object else placeholder for f in functionals])
+    anchor_mapped, _ = _padded(
+        [substitution.anchor_points[i] if substituted and f.anchor_object else placeholder
+         for i, f in enumerate(functionals)])
     poses = demo.objects[name].poses
-    source_cam, new_cam, anchor_cam = [], [], []
+    source_cam, new_cam, anchor_source, anchor_new = [], [], [], []
     for i, f in enumerate(functionals):
         pose = poses[f.tstamp]
         source_cam.append(_apply(pose, points[i]))
         new_cam.append(_apply(pose @ keyframes[i], mapped[i]))
-        anchor_pose = (demo.objects[f.anchor_object].poses[f.tstamp] if f.anchor_object
-                       else np.eye(4))
-        anchor_cam.append(_apply(anchor_pose, anchor_local[i]))
-    anchor_cam = np.asarray(anchor_cam, np.float32)
+        if not f.anchor_object:
+            anchor_source.append(anchor_local[i])
+            anchor_new.append(anchor_local[i])
+            continue
+        anchor_source.append(_apply(demo.objects[f.anchor_object].poses[f.tstamp],
+                                    anchor_local[i]))
+        anchor_new.append(_apply(anchor_poses[f.tstamp], anchor_mapped[i]) if substituted
+                          else anchor_source[-1])
+    as32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
     return np.asarray(alignment.anchor_offsets(
-        np.asarray(source_cam, np.float32), np.asarray(new_cam, np.float32), anchor_cam,
-        anchor_cam, weights, anchor_weights, jnp.asarray([bool(f.anchor_object)
-                                                          for f in functionals])))
+        as32(source_cam), as32(new_cam), as32(anchor_source), as32(anchor_new), weights,
+        anchor_weights, jnp.asarray([bool(f.anchor_object) for f in functionals])))
 
 
 class SourceFrames:
     """The source episode decoded once and shared by every substitution: depth as
     uint16 sensor units (exact, half the memory of float32) and the masks to remove
-    (the substituted object) and to keep still (every other object). Memory: one
+    (the substituted objects) and to keep still (every other object). Memory: one
     episode, [L, H, W] x (2 + 1 + 1) bytes."""
 
-    def __init__(self, demo, object_name: str, max_frames: int = 0):
+    def __init__(self, demo, object_names: str | Sequence[str], max_frames: int = 0):
+        """object_names: the substituted object(s), whose pixels are removed."""
+        names = {object_names} if isinstance(object_names, str) else set(object_names)
         self.demo = demo
+        self.object_names = names
         self.length = min(demo.num_frames, max_frames) if max_frames else demo.num_frames
         scale = demo.camera.depth_scale
         self.depth_units = np.stack([np.round(demo.depth(t) / scale).astype(np.uint16)
@@ -219,7 +271,7 @@ class SourceFrames:
         self.remove = np.zeros(shape, bool)
         self.keep = np.zeros(shape, bool)
         for name in demo.objects:
-            target = self.remove if name == object_name else self.keep
+            target = self.remove if name in names else self.keep
             for t in range(self.length):
                 target[t] |= demo.mask(name, t)
 
@@ -239,12 +291,14 @@ def _workspace(box: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     return box[0::2], box[1::2]
 
 
-def composite_chunks(frames: SourceFrames, renderer: ObjectRenderer | None,
-                     poses: np.ndarray, offsets: np.ndarray, config: GenerateConfig,
+def composite_chunks(frames: SourceFrames,
+                     objects: Sequence[tuple[ObjectRenderer, np.ndarray]],
+                     offsets: np.ndarray, config: GenerateConfig,
                      timings: dict | None = None) -> Iterator[tuple]:
-    """Step 4 up to the crop, chunk by chunk. renderer None: no object is drawn (the
-    source scene, minus the object). Yields (frame indices [C], composite depth
-    [C, H, W], base points [C, H*W, 3], keep [C, H*W]) as numpy arrays."""
+    """Step 4 up to the crop, chunk by chunk. objects: (renderer, [L, 4, 4] poses ->
+    camera) of every substituted object; none: the source scene minus the removed
+    objects. Yields (frame indices [C], composite depth [C, H, W], base points
+    [C, H*W, 3], keep [C, H*W]) as numpy arrays."""
     camera = frames.demo.camera
     box_min, box_max = _workspace(config.workspace)
     empty = jnp.asarray(frames.demo.empty_depth, jnp.float32)
@@ -257,14 +311,14 @@ def composite_chunks(frames: SourceFrames, renderer: ObjectRenderer | None,
         real = np.arange(start, min(start + size, frames.length))
         # Pad the last chunk to the jitted chunk size, so there is one compilation.
         index = np.concatenate([real, np.full(size - len(real), real[-1])])
-        objects = np.full((size, camera.height, camera.width), np.inf, np.float32)
-        if renderer is not None:
+        drawn = np.full((size, camera.height, camera.width), np.inf, np.float32)
+        for renderer, poses in objects:
             for i, t in enumerate(real):
-                objects[i] = renderer.render(poses[t])
+                drawn[i] = np.minimum(drawn[i], renderer.render(poses[t]))
         rendered = time.perf_counter()
         composite, points, keep = composite_frames(
             jnp.asarray(frames.depth(index)), empty, jnp.asarray(frames.remove[index]),
-            jnp.asarray(frames.keep[index]), jnp.asarray(objects),
+            jnp.asarray(frames.keep[index]), jnp.asarray(drawn),
             jnp.asarray(offsets[index], jnp.float32), intrinsics, c2b, box_min, box_max,
             config.foreground_threshold)
         out = (real, np.asarray(composite)[:len(real)], np.asarray(points)[:len(real)],
@@ -275,10 +329,11 @@ def composite_chunks(frames: SourceFrames, renderer: ObjectRenderer | None,
         yield out
 
 
-def observe_episode(frames: SourceFrames, renderer: ObjectRenderer | None, plan_poses,
+def observe_episode(frames: SourceFrames, objects: Sequence[tuple[ObjectRenderer, np.ndarray]],
                     offsets, config: GenerateConfig, timings: dict | None = None,
                     seed: int = 0, pool: sampling.SamplerPool | None = None) -> np.ndarray:
-    """All observations of an episode: [L, N, 3] float32 base-frame points. With a pool,
+    """All observations of an episode: [L, N, 3] float32 base-frame points; objects as
+    in composite_chunks. With a pool,
     chunk k+1 is composited while the workers downsample chunk k; at most two chunks are
     in flight, so memory stays bounded."""
     timings = timings if timings is not None else {}
@@ -295,8 +350,8 @@ def observe_episode(frames: SourceFrames, renderer: ObjectRenderer | None, plan_
         timings["sample_wait"] = timings.get("sample_wait", 0.0) + time.perf_counter() - began
 
     try:
-        for real, _, points, keep in composite_chunks(frames, renderer, plan_poses, offsets,
-                                                      config, timings):
+        for real, _, points, keep in composite_chunks(frames, objects, offsets, config,
+                                                      timings):
             began = time.perf_counter()
             for i, t in enumerate(real):
                 pending.append((int(t), pool.submit(points[i][keep[i]], config.num_points,
@@ -311,27 +366,56 @@ def observe_episode(frames: SourceFrames, renderer: ObjectRenderer | None, plan_
     return out
 
 
-def scaled_substitution(plugged, j: int, scale: float, object_name: str,
-                        functionals, gripper_keypoint, mapped: np.ndarray) -> Substitution:
+def mapped_point_sets(demo, object_name: str, anchored_by: str | None = None
+                      ) -> list[np.ndarray]:
+    """The point sets of an object that its warp W maps, in order: every functional's
+    keypoints, then x_g when gripped; for an anchor object (anchored_by: the object
+    whose functionals anchor to it), its own functionals, then the anchor points of
+    each of anchored_by's functionals that anchor to it. Each is [P, 3]."""
+    annotation = demo.annotation.objects[object_name]
+    sets = [np.asarray(f.points, np.float64) for f in annotation.functionals]
+    if anchored_by is not None:
+        sets += [np.asarray(f.anchor_points, np.float64)
+                 for f in demo.annotation.objects[anchored_by].functionals
+                 if f.anchor_object == object_name]
+    elif annotation.gripper_keypoint is not None:
+        sets.append(np.asarray(annotation.gripper_keypoint, np.float64)[None])
+    return sets
+
+
+def scaled_substitution(plugged, j: int, scale: float, demo, object_name: str,
+                        mapped: np.ndarray, anchored_by: str | None = None) -> Substitution:
     """Library shape j scaled so its bbox diagonal is `scale` x that of S_a, uniformly
     about its canonical origin (which keeps its base on z = 0 and its body axis); the
-    mapped keypoints scale with it. mapped: [M, 3] W_aj of the stacked keypoints
-    (functionals in order, then x_g)."""
+    mapped keypoints scale with it. mapped: [M, 3] W_aj of the stacked
+    `mapped_point_sets(demo, object_name, anchored_by)`. For an anchor object the anchor
+    points go to `anchor_points` of the returned substitution (attach it to the main
+    one with dataclasses.replace(main, anchor=...), see `attach_anchor`)."""
     library = plugged.library
     record = library.records[j]
     diagonal_a = float(np.linalg.norm(plugged.record.mesh.extents))
     factor = scale * diagonal_a / float(np.linalg.norm(record.mesh.extents))
     mesh = record.mesh.copy()
     mesh.apply_scale(factor)
-    mapped = mapped * factor
-    sets, at = [], 0
-    for f in functionals:
-        sets.append(mapped[at:at + len(f.points)])
-        at += len(f.points)
-    grip = mapped[at] if gripper_keypoint is not None else None
+    sizes = [len(p) for p in mapped_point_sets(demo, object_name, anchored_by)]
+    sets = np.split(np.asarray(mapped) * factor, np.cumsum(sizes)[:-1])
+    functionals = demo.annotation.objects[object_name].functionals
+    own, rest = tuple(sets[:len(functionals)]), sets[len(functionals):]
+    grip = rest[0][0] if rest and anchored_by is None else None
     return Substitution(object_name=object_name, shape_name=record.name, mesh=mesh,
-                        functional_points=tuple(sets), gripper_keypoint=grip, scale=scale,
-                        scale_factor=factor)
+                        functional_points=own, gripper_keypoint=grip, scale=scale,
+                        scale_factor=factor,
+                        anchor_points=tuple(rest) if anchored_by is not None else ())
+
+
+def attach_anchor(demo, main: Substitution, anchor: Substitution) -> Substitution:
+    """main with its anchor object substituted: anchor_points per main functional (None
+    where a functional anchors to nothing, or to another object)."""
+    functionals = demo.annotation.objects[main.object_name].functionals
+    mapped = iter(anchor.anchor_points)
+    per_functional = tuple(next(mapped) if f.anchor_object == anchor.object_name else None
+                           for f in functionals)
+    return dataclasses.replace(main, anchor=anchor, anchor_points=per_functional)
 
 
 def choose_object(demo, category: str, requested: str = "") -> str:
@@ -363,9 +447,77 @@ def resolve_shapes(library, names: Sequence[str], include_template: bool) -> lis
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class AnchorSource:
+    """An anchor object (pour_water's static mug) substituted from its own library.
+
+    Episode k of a run gets anchor shape indices[k % n] at scales[(k // n) % len(scales)]
+    (n = len(indices)), so every (anchor shape, scale) pair is used before any repeats.
+
+    Attributes:
+      plugged: the recorded anchor object plugged into its library.
+      object_name: the anchor object's name in the demo.
+      anchored_by: the object whose functionals anchor to it.
+      indices: anchor-library shape indices; scales: relative bbox diagonals.
+      library_dir: where the anchor library was loaded from (for metrics).
+    """
+
+    plugged: object
+    object_name: str
+    anchored_by: str
+    indices: tuple[int, ...]
+    scales: tuple[float, ...] = (1.0,)
+    library_dir: str = ""
+
+    def pick(self, episode: int) -> tuple[int, int, float]:
+        """(row in indices, shape index, scale) of the k-th episode."""
+        row = episode % len(self.indices)
+        scale = self.scales[(episode // len(self.indices)) % len(self.scales)]
+        return row, self.indices[row], scale
+
+
+def anchor_objects(demo, object_name: str) -> list[str]:
+    """Objects that object_name's functionals anchor to, in order of first use."""
+    functionals = demo.annotation.objects[object_name].functionals
+    return list(dict.fromkeys(f.anchor_object for f in functionals if f.anchor_object))
+
+
+def substitutions(demo, plugged, object_name: str, indices: Sequence[int],
+                  scales: Sequence[float], anchor: AnchorSource | None = None,
+                  timings: dict | None = None) -> Iterator[Substitution]:
+    """Step 1 for every (shape, scale), shapes outer: W_aj of all keypoints of all
+    shapes in one vmapped call (and of the anchor's through its own library)."""
+    timings = timings if timings is not None else {}
+    for scale in scales:
+        if scale <= 0:
+            raise GenerationError(f"scales: must be > 0, got {scale}")
+    began = time.perf_counter()
+    stacked = np.concatenate(mapped_point_sets(demo, object_name), 0)
+    mapped_all = np.asarray(plugged.map_points(stacked, list(indices)))  # [J, M, 3]
+    if anchor is not None:
+        anchor_stacked = np.concatenate(mapped_point_sets(demo, anchor.object_name,
+                                                          anchored_by=object_name), 0)
+        anchor_mapped = np.asarray(anchor.plugged.map_points(anchor_stacked,
+                                                             list(anchor.indices)))
+    timings["correspondence"] = timings.get("correspondence", 0.0) + (
+        time.perf_counter() - began)
+    episode = 0
+    for row, j in enumerate(indices):
+        for scale in scales:
+            sub = scaled_substitution(plugged, j, scale, demo, object_name, mapped_all[row])
+            if anchor is not None:
+                anchor_row, m, anchor_scale = anchor.pick(episode)
+                sub = attach_anchor(demo, sub, scaled_substitution(
+                    anchor.plugged, m, anchor_scale, demo, anchor.object_name,
+                    anchor_mapped[anchor_row], anchored_by=object_name))
+            episode += 1
+            yield sub
+
+
 def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
                      config: GenerateConfig, length: int) -> dict:
     functionals = demo.annotation.objects[substitution.object_name].functionals
+    anchor = substitution.anchor
     return {
         "source_demo": str(demo.root), "object": substitution.object_name,
         "shape": substitution.shape_name, "scale": substitution.scale,
@@ -377,62 +529,74 @@ def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
         "gripper_keypoint": (None if substitution.gripper_keypoint is None
                              else np.asarray(substitution.gripper_keypoint).tolist()),
         "max_gripper_offset_m": float(np.linalg.norm(plan.offsets, axis=1).max()),
+        "anchor_object": None if anchor is None else anchor.object_name,
+        "anchor_shape": None if anchor is None else anchor.shape_name,
+        "anchor_scale": None if anchor is None else anchor.scale,
+        "anchor_scale_factor": None if anchor is None else anchor.scale_factor,
+        "anchor_pose_t0": None if plan.anchor_poses is None else plan.anchor_poses[0].tolist(),
     }
 
 
 def generate_episodes(demo, plugged, object_name: str, indices: Sequence[int],
                       scales: Sequence[float], writer: EpisodeWriter, config: GenerateConfig,
-                      frames: SourceFrames | None = None, progress: bool = True) -> dict:
+                      frames: SourceFrames | None = None, progress: bool = True,
+                      anchor: AnchorSource | None = None) -> dict:
     """Steps 1-5 for every (shape, scale). Returns timings and per-episode summaries."""
     pool = sampling.SamplerPool(config.workers)
     try:
         return _generate_episodes(demo, plugged, object_name, indices, scales, writer, config,
-                                  frames, progress, pool)
+                                  frames, progress, pool, anchor)
     finally:
         pool.close()
 
 
 def _generate_episodes(demo, plugged, object_name, indices, scales, writer, config, frames,
-                       progress, pool) -> dict:
-    annotation = demo.annotation.objects[object_name]
-    functionals = annotation.functionals
-    stacked = [f.points for f in functionals]
-    if annotation.gripper_keypoint is not None:
-        stacked.append(np.asarray(annotation.gripper_keypoint, np.float64)[None])
-    stacked = np.concatenate(stacked, 0)
+                       progress, pool, anchor) -> dict:
+    timings: dict = {}
+    subs = substitutions(demo, plugged, object_name, indices, scales, anchor, timings)
     began = time.perf_counter()
-    mapped_all = np.asarray(plugged.map_points(stacked, list(indices)))  # [J, M, 3]
-    timings = {"correspondence": time.perf_counter() - began}
-    frames = frames or SourceFrames(demo, object_name, config.max_frames)
-    timings["decode"] = time.perf_counter() - began - timings["correspondence"]
+    removed = [object_name] + ([anchor.object_name] if anchor is not None else [])
+    frames = frames or SourceFrames(demo, removed, config.max_frames)
+    if not set(removed) <= frames.object_names:
+        raise GenerationError(f"the shared source frames remove {sorted(frames.object_names)}"
+                              f", but this run substitutes {removed}")
+    timings["decode"] = time.perf_counter() - began
+    renderers: dict = {}  # the anchor's meshes repeat across episodes
+
+    def renderer_of(mesh):
+        if id(mesh) not in renderers:
+            renderers[id(mesh)] = (mesh, ObjectRenderer(
+                mesh, demo.camera.intrinsics, demo.camera.width, demo.camera.height,
+                config.render_max_faces))
+        return renderers[id(mesh)][1]
+
     episodes = []
-    for row, j in enumerate(indices):
-        for scale in scales:
-            if scale <= 0:
-                raise GenerationError(f"scales: must be > 0, got {scale}")
-            start = time.perf_counter()
-            sub = scaled_substitution(plugged, j, scale, object_name, functionals,
-                                      annotation.gripper_keypoint, mapped_all[row])
-            plan = plan_episode(demo, sub, config.nofwa, config.nogac)
-            t_plan = time.perf_counter()
-            renderer = ObjectRenderer(sub.mesh, demo.camera.intrinsics, demo.camera.width,
-                                      demo.camera.height, config.render_max_faces)
-            timings["plan"] = timings.get("plan", 0.0) + t_plan - start
-            timings["scene"] = timings.get("scene", 0.0) + time.perf_counter() - t_plan
-            points = observe_episode(frames, renderer, plan.poses, plan.offsets, config,
-                                     timings, seed=config.seed, pool=pool)
-            t_write = time.perf_counter()
-            length = frames.length
-            writer.add_episode(points, plan.actions[:length], demo.gripper[:length],
-                               episode_metadata(demo, sub, plan, config, length))
-            timings["write"] = timings.get("write", 0.0) + time.perf_counter() - t_write
-            episodes.append({"shape": sub.shape_name, "scale": scale,
-                             "seconds": time.perf_counter() - start, "frames": length,
-                             "max_gripper_offset_m": float(np.linalg.norm(plan.offsets,
-                                                                           axis=1).max())})
-            if progress:
-                print(f"  {sub.shape_name} x{scale:g}: {length} frames in "
-                      f"{episodes[-1]['seconds']:.1f} s")
+    start = time.perf_counter()
+    for sub in subs:
+        plan = plan_episode(demo, sub, config.nofwa, config.nogac)
+        t_plan = time.perf_counter()
+        objects = [(renderer_of(mesh), poses) for mesh, poses in plan.objects(sub)]
+        timings["plan"] = timings.get("plan", 0.0) + t_plan - start
+        timings["scene"] = timings.get("scene", 0.0) + time.perf_counter() - t_plan
+        points = observe_episode(frames, objects, plan.offsets, config, timings,
+                                 seed=config.seed, pool=pool)
+        t_write = time.perf_counter()
+        length = frames.length
+        writer.add_episode(points, plan.actions[:length], demo.gripper[:length],
+                           episode_metadata(demo, sub, plan, config, length))
+        timings["write"] = timings.get("write", 0.0) + time.perf_counter() - t_write
+        renderers.pop(id(sub.mesh), None)
+        episodes.append({"shape": sub.shape_name, "scale": sub.scale,
+                         "anchor_shape": sub.anchor.shape_name if sub.anchor else None,
+                         "seconds": time.perf_counter() - start, "frames": length,
+                         "max_gripper_offset_m": float(np.linalg.norm(plan.offsets,
+                                                                       axis=1).max())})
+        if progress:
+            extra = (f" (anchor {sub.anchor.shape_name} x{sub.anchor.scale:g})"
+                     if sub.anchor else "")
+            print(f"  [{len(episodes)}/{len(indices) * len(scales)}] {sub.shape_name} "
+                  f"x{sub.scale:g}{extra}: {length} frames in {episodes[-1]['seconds']:.1f} s")
+        start = time.perf_counter()
     return {"timings": timings, "episodes": episodes}
 
 
@@ -449,9 +613,8 @@ def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = Fa
     began = time.perf_counter()
     demo_dir = builtin.demo_dir(config, quick=quick, progress=progress)
     demo = load_demo(demo_dir)
-    # The gripped object's category first: its library is the default one. Objects of
-    # other categories (pour_water's static mug, an anchor) stay as recorded, so the
-    # library need not have them; choose_object fails if it has none of the demo's.
+    # The gripped object's category first: its library is the default one. Anchor
+    # objects (pour_water's static mug) come from their own library (anchor_library).
     annotated = [o for o in demo.annotation.objects.values() if o.functionals]
     categories = list(dict.fromkeys(o.category for o in sorted(
         annotated, key=lambda o: (not o.gripped, o.name))))
@@ -462,11 +625,12 @@ def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = Fa
     t_loaded = time.perf_counter()
     plugged = library.plug(demo.objects[object_name].mesh, name=f"{object_name}_scan",
                            progress=progress)
+    anchor = _anchor_source(demo, object_name, config, quick, progress)
     t_plugged = time.perf_counter()
     writer = EpisodeWriter(config.zarr_path(), config.num_points, append=config.append,
                            action_is_next=config.action_is_next)
     result = generate_episodes(demo, plugged, object_name, indices, config.scales, writer,
-                               config, progress=progress)
+                               config, progress=progress, anchor=anchor)
     seconds_generate = time.perf_counter() - t_plugged
     frames = sum(e["frames"] for e in result["episodes"])
     figure = None
@@ -476,6 +640,8 @@ def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = Fa
             result["episodes"]), out_dir, config)
     metrics = {
         "demo": str(demo.root), "library": str(library_dir), "object": object_name,
+        "anchor_object": anchor.object_name if anchor else None,
+        "anchor_library": anchor.library_dir if anchor else None,
         "zarr": str(config.zarr_path()), "episodes": len(result["episodes"]),
         "frames": frames, "num_points": config.num_points, "sampling": config.sampling,
         "nofwa": config.nofwa, "nogac": config.nogac,
@@ -487,3 +653,31 @@ def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = Fa
     }
     save_json(metrics, out_dir / "metrics.json")
     return metrics
+
+
+def _anchor_source(demo, object_name: str, config: GenerateConfig, quick: bool,
+                   progress: bool) -> AnchorSource | None:
+    """The anchor object of object_name's functionals, plugged into its own library
+    (built if missing, like the main one), or None (no anchor, or anchor_library
+    "none"). Only one anchor object is supported: the paper's pour_water has one."""
+    from shapegen_jax.generation import builtin
+    from shapegen_jax.library import ShapeLibrary
+
+    names = anchor_objects(demo, object_name)
+    if not names or config.anchor_library == "none":
+        return None
+    if len(names) > 1:
+        raise GenerationError(f"{demo.root}: {object_name}'s functionals anchor to "
+                              f"{names}; only one anchor object is supported")
+    name = names[0]
+    category = demo.annotation.objects[name].category
+    where = dataclasses.replace(config, library=config.anchor_library)
+    library_dir = builtin.library_dir(where, [category], quick=quick, progress=progress)
+    library = ShapeLibrary.load(library_dir)
+    if library.category != category:
+        raise GenerationError(f"anchor_library: {library_dir} holds {library.category} "
+                              f"shapes, but anchor object '{name}' is a {category}")
+    plugged = library.plug(demo.objects[name].mesh, name=f"{name}_scan", progress=progress)
+    return AnchorSource(plugged=plugged, object_name=name, anchored_by=object_name,
+                        indices=tuple(resolve_shapes(library, ("all",), False)),
+                        scales=tuple(config.scales), library_dir=str(library_dir))

@@ -28,8 +28,9 @@ from shapegen_jax.utils.config_flags import save_json, to_dict
 WORLD_FILE = "world.json"
 # Source shapes when --object_seed is -1: a mug, and a side-handled kettle (grasped
 # from behind, the common real-world kettle); both from LIBRARY_SEEDS but outside the
-# default libraries (seeds 0-5, train_library.py), as a scanned object would be.
-DEFAULT_SEEDS = {"mug": 6, "kettle": 6}
+# default libraries (train_library.py: mugs 0-5; kettles the first 6 side-handled
+# seeds, 1, 6, 9, 11, 14, 21), as a scanned object would be.
+DEFAULT_SEEDS = {"mug": 6, "kettle": 23}
 
 
 @dataclasses.dataclass(frozen=True)
