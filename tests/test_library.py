@@ -101,6 +101,18 @@ def test_save_load_round_trip_gives_identical_map_points(library, tmp_path):
         loaded.map_from_template(points, 2), library.map_from_template(points, 2))
 
 
+def test_plug_cache_reuses_the_warp_and_misses_on_another_shape(library, tmp_path):
+    blob = ellipsoid([0.05, 0.055, 0.05])
+    first = library.plug(blob, progress=False, cache_dir=tmp_path)
+    again = library.plug(blob, progress=False, cache_dir=tmp_path)
+    assert not first.cached and again.cached and len(list(tmp_path.iterdir())) == 1
+    points = first.record.mesh.vertices[:40]
+    np.testing.assert_array_equal(again.map_points(points, [1, 2]),
+                                  first.map_points(points, [1, 2]))
+    other = library.plug(ellipsoid([0.06, 0.05, 0.05]), progress=False, cache_dir=tmp_path)
+    assert not other.cached and len(list(tmp_path.iterdir())) == 2
+
+
 def test_not_a_library_and_corrupt_checkpoint(library, tmp_path):
     with pytest.raises(CheckpointError, match="not a shape library"):
         ShapeLibrary.load(tmp_path)

@@ -44,6 +44,7 @@ class GenerateConfig:
     anchor_library: str = ""  # library that substitutes anchor objects (pour_water's static mug); "": libraries/<their category>; "none": keep them as recorded.
     out: str = ""  # output zarr; "": generated/<demo folder name>.zarr.
     out_dir: str = ""  # metrics, config, figures; "": results/generate_<demo folder name>.
+    plug_cache: str = "cache/plugs"  # reuse W_a0 of an already plugged S_a from here; "": always train.
     append: bool = False  # add episodes to an existing zarr instead of replacing it.
     object: str = ""  # demo object to substitute; "": the annotated one of the library's category.
     shapes: tuple[str, ...] = ("all",)  # library shape names or indices; "all": every non-template shape.
@@ -624,7 +625,7 @@ def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = Fa
     indices = resolve_shapes(library, config.shapes, config.include_template)
     t_loaded = time.perf_counter()
     plugged = library.plug(demo.objects[object_name].mesh, name=f"{object_name}_scan",
-                           progress=progress)
+                           progress=progress, cache_dir=config.plug_cache or None)
     anchor = _anchor_source(demo, object_name, config, quick, progress)
     t_plugged = time.perf_counter()
     writer = EpisodeWriter(config.zarr_path(), config.num_points, append=config.append,
@@ -646,6 +647,7 @@ def run_generate(config: GenerateConfig, progress: bool = True, quick: bool = Fa
         "frames": frames, "num_points": config.num_points, "sampling": config.sampling,
         "nofwa": config.nofwa, "nogac": config.nogac,
         "seconds_load": t_loaded - began, "seconds_plug": t_plugged - t_loaded,
+        "plug_cached": plugged.cached,
         "seconds_generate": seconds_generate,
         "fps": frames / max(seconds_generate, 1e-9),
         "timings": result["timings"], "per_episode": result["episodes"],
@@ -677,7 +679,8 @@ def _anchor_source(demo, object_name: str, config: GenerateConfig, quick: bool,
     if library.category != category:
         raise GenerationError(f"anchor_library: {library_dir} holds {library.category} "
                               f"shapes, but anchor object '{name}' is a {category}")
-    plugged = library.plug(demo.objects[name].mesh, name=f"{name}_scan", progress=progress)
+    plugged = library.plug(demo.objects[name].mesh, name=f"{name}_scan", progress=progress,
+                           cache_dir=config.plug_cache or None)
     return AnchorSource(plugged=plugged, object_name=name, anchored_by=object_name,
                         indices=tuple(resolve_shapes(library, ("all",), False)),
                         scales=tuple(config.scales), library_dir=str(library_dir))

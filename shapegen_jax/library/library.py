@@ -190,11 +190,26 @@ class ShapeLibrary:
         return len(self.records) - 1
 
     def plug(self, mesh_a: ShapeLike, name: str = "plugged", progress: bool = True,
-             checkpoint_dir: Path | str | None = None, **load_options) -> "PluggedShape":
+             checkpoint_dir: Path | str | None = None, cache_dir: Path | str | None = None,
+             **load_options) -> "PluggedShape":
         """Trains W_a0 (scan S_a -> template) and returns a PluggedShape that maps S_a's
-        points onto every library shape."""
+        points onto every library shape.
+
+        cache_dir: keep W_a0 there, keyed by everything it depends on (the template's
+        SDF and mesh, S_a's mesh, the warp config and seed, the name), and reuse it:
+        generating from several demos of one scanned object plugs it once."""
         record = as_record(mesh_a, name=name, category=self.category, **load_options)
         began = time.perf_counter()
+        cached = Path(cache_dir) / f"plug_{self._plug_key(record)}.npz" if cache_dir else None
+        if cached is not None and cached.is_file():
+            with np.load(cached) as data:
+                leaves = [jnp.asarray(data[f"leaf_{i}"]) for i in range(len(data.files) - 1)]
+                losses = data["final_losses"].tolist()
+            structure = jax.tree_util.tree_structure(_take(self.warp_params, slice(0, 1)))
+            return PluggedShape(library=self, record=record,
+                                warp_params=jax.tree_util.tree_unflatten(structure, leaves),
+                                seconds=time.perf_counter() - began, final_losses=losses,
+                                cached=True)
         samples = training_samples(record.mesh_unit, self.config.samples)
         points, sdf = near_surface(samples.points, samples.sdf, self.config.warp_band)
         result = fit_warps(points[None], sdf[None], _take(self.sdf_params, slice(0, 1)),
@@ -206,7 +221,29 @@ class ShapeLibrary:
         plugged = PluggedShape(library=self, record=record, warp_params=result.params,
                                seconds=time.perf_counter() - began,
                                final_losses=result.losses[0, -1].tolist())
+        if cached is not None:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            leaves = jax.tree_util.tree_leaves(result.params)
+            partial = cached.with_suffix(".tmp.npz")
+            np.savez(partial, final_losses=np.asarray(plugged.final_losses),
+                     **{f"leaf_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+            partial.replace(cached)
         return plugged
+
+    def _plug_key(self, record: ShapeRecord) -> str:
+        """What W_a0 depends on, hashed: the template's SDF params and mesh, S_a's mesh
+        and name, the warp, sample and band settings, and the seed."""
+        digest = hashlib.sha1()
+        for leaf in jax.tree_util.tree_leaves(_take(self.sdf_params, slice(0, 1))):
+            digest.update(np.asarray(leaf).tobytes())
+        for mesh in (self.records[0].mesh, record.mesh):
+            digest.update(np.asarray(mesh.vertices, np.float64).tobytes())
+            digest.update(np.asarray(mesh.faces, np.int64).tobytes())
+        digest.update(json.dumps([to_dict(self.config.warp), to_dict(self.config.samples),
+                                  self.config.warp_band, self.config.warp_surface_points,
+                                  self.seed, record.name], sort_keys=True,
+                                 default=str).encode())
+        return digest.hexdigest()[:24]
 
     # ------------------------------------------------------------------ queries
 
@@ -350,8 +387,9 @@ class PluggedShape:
       library: the ShapeLibrary.
       record: S_a (metres, canonical frame, normalization).
       warp_params: W_a0, stacked with a leading axis of 1.
-      seconds: wall time of plugging (samples + warp fit).
-      final_losses: the last (sdf, pw, pp) loss terms of W_a0.
+      seconds: wall time of plugging (samples + warp fit, or the cache read).
+      final_losses: the last loss terms (LOSS_TERMS) of W_a0.
+      cached: True when W_a0 was read from the plug cache instead of trained.
     """
 
     library: ShapeLibrary
@@ -359,6 +397,7 @@ class PluggedShape:
     warp_params: dict
     seconds: float = 0.0
     final_losses: list = dataclasses.field(default_factory=list)
+    cached: bool = False
 
     def map_points(self, points_a: np.ndarray, j, refine: bool = True,
                    return_converged: bool = False):
