@@ -34,10 +34,10 @@ def source_clouds(demo, frames, config) -> np.ndarray:
     [len(frames), N, 3]."""
     from shapegen_jax.generation import sampling
     from shapegen_jax.generation.observation import composite_frames
-    from shapegen_jax.generation.pipeline import _workspace
+    from shapegen_jax.generation.pipeline import workspace_box
     import jax.numpy as jnp
 
-    box_min, box_max = _workspace(config.workspace)
+    box_min, box_max = workspace_box(config.workspace)
     depth = np.stack([demo.depth(t) for t in frames])
     zeros = np.zeros(depth.shape, bool)
     _, points, keep = composite_frames(

@@ -282,7 +282,8 @@ class SourceFrames:
             self.demo.camera.depth_scale)
 
 
-def _workspace(box: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+def workspace_box(box: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The crop box x0,x1,y0,y1,z0,z1 (base frame, m) -> (min [3], max [3]); empty: no crop."""
     if not box:
         return np.full(3, -np.inf, np.float32), np.full(3, np.inf, np.float32)
     if len(box) != 6 or any(box[2 * i] >= box[2 * i + 1] for i in range(3)):
@@ -295,21 +296,25 @@ def _workspace(box: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
 def composite_chunks(frames: SourceFrames,
                      objects: Sequence[tuple[ObjectRenderer, np.ndarray]],
                      offsets: np.ndarray, config: GenerateConfig,
-                     timings: dict | None = None) -> Iterator[tuple]:
+                     timings: dict | None = None,
+                     frame_indices: Sequence[int] | None = None) -> Iterator[tuple]:
     """Step 4 up to the crop, chunk by chunk. objects: (renderer, [L, 4, 4] poses ->
     camera) of every substituted object; none: the source scene minus the removed
-    objects. Yields (frame indices [C], composite depth [C, H, W], base points
-    [C, H*W, 3], keep [C, H*W]) as numpy arrays."""
+    objects. frame_indices: only these frames (default all). Yields (frame indices
+    [C], composite depth [C, H, W], base points [C, H*W, 3], keep [C, H*W]) as numpy
+    arrays."""
     camera = frames.demo.camera
-    box_min, box_max = _workspace(config.workspace)
+    box_min, box_max = workspace_box(config.workspace)
     empty = jnp.asarray(frames.demo.empty_depth, jnp.float32)
     intrinsics = jnp.asarray(camera.intrinsics, jnp.float32)
     c2b = jnp.asarray(camera.T_c2b, jnp.float32)
     timings = timings if timings is not None else {}
     size = config.chunk_frames
-    for start in range(0, frames.length, size):
+    order = (np.arange(frames.length) if frame_indices is None
+             else np.asarray(frame_indices, np.int64))
+    for start in range(0, len(order), size):
         began = time.perf_counter()
-        real = np.arange(start, min(start + size, frames.length))
+        real = order[start:start + size]
         # Pad the last chunk to the jitted chunk size, so there is one compilation.
         index = np.concatenate([real, np.full(size - len(real), real[-1])])
         drawn = np.full((size, camera.height, camera.width), np.inf, np.float32)

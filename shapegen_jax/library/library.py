@@ -174,20 +174,38 @@ class ShapeLibrary:
                   **load_options) -> int:
         """Adds one shape in O(1): fits its SDF and W_0j only; every other parameter
         stays bit-identical. Returns the new shape's index."""
-        record = as_record(mesh, name=name or f"shape_{len(self.records)}",
-                           category=self.category, **load_options)
-        if name:
-            record.name = name
-        _unique_names([record], taken=self.names)
-        sdf_params, sdf_metrics = _fit_shape_sdfs([record], self.config, self.seed, None,
-                                                  progress)
-        warp_params, warp_metrics = _fit_template_warps(self.records[0], [record], sdf_params,
-                                                        self.config, self.seed, None, progress)
-        self.records.append(record)
+        return self.add_shapes([mesh], [name] if name else None, progress,
+                               **load_options)[0]
+
+    def add_shapes(self, meshes: Sequence[ShapeLike], names: Sequence[str] | None = None,
+                   progress: bool = True, checkpoint_dir: Path | str | None = None,
+                   **load_options) -> list[int]:
+        """Adds K shapes at once: their K SDFs in one vmapped fit, then their K warps
+        W_0j in another; every existing parameter stays bit-identical. Returns the new
+        shapes' indices."""
+        if names is not None and len(names) != len(meshes):
+            raise ConfigError(f"add_shapes: {len(meshes)} meshes but {len(names)} names")
+        first = len(self.records)
+        records = []
+        for k, mesh in enumerate(meshes):
+            name = names[k] if names else None
+            record = as_record(mesh, name=name or f"shape_{first + k}",
+                               category=self.category, **load_options)
+            if name:
+                record.name = name
+            records.append(record)
+        _unique_names(records, taken=self.names)
+        ckpt = Path(checkpoint_dir) if checkpoint_dir else None
+        sdf_params, sdf_metrics = _fit_shape_sdfs(records, self.config, self.seed,
+                                                  ckpt and ckpt / "sdf", progress)
+        warp_params, warp_metrics = _fit_template_warps(
+            self.records[0], records, sdf_params, self.config, self.seed,
+            ckpt and ckpt / "warp", progress)
+        self.records.extend(records)
         self.sdf_params = _concat([self.sdf_params, sdf_params])
         self.warp_params = _concat([self.warp_params, warp_params])
-        self.fit_metrics.append(dict(sdf_metrics[0], **warp_metrics[0]))
-        return len(self.records) - 1
+        self.fit_metrics.extend(dict(s, **w) for s, w in zip(sdf_metrics, warp_metrics))
+        return list(range(first, len(self.records)))
 
     def plug(self, mesh_a: ShapeLike, name: str = "plugged", progress: bool = True,
              checkpoint_dir: Path | str | None = None, cache_dir: Path | str | None = None,

@@ -1,0 +1,35 @@
+"""The paper's Table "Results of data realism", replay columns, on held-out test shapes,
+with the observation fidelity of ShapeGen's composites.
+
+    python experiments/table_realism.py
+    python experiments/table_realism.py --eval_tasks hang_mug,serve_kettle --fidelity_every 10
+
+Writes results/table_realism/metrics.json (tasks.<task>.{shapegen,source},
+total, fidelity_chamfer_mm_mean/p95, source_fidelity_chamfer_mm_mean, failure_reasons)
+and table.png.
+"""
+
+from shapegen_jax.evaluation.tables import QUICK, TableRealismConfig, run_table_realism
+from shapegen_jax.utils import cli
+from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
+
+define_experiment_flags(TableRealismConfig)
+
+
+def main(argv):
+    del argv
+    config = config_from_flags(TableRealismConfig, quick=QUICK)
+    metrics = run_table_realism(config)
+    print(metrics["table"])
+    if metrics["fidelity_frames"]:
+        print(f"observation fidelity (Chamfer to ground-truth renders, "
+              f"{metrics['fidelity_frames']} frames): ShapeGen "
+              f"{metrics['fidelity_chamfer_mm_mean']:.2f} mm mean, "
+              f"{metrics['fidelity_chamfer_mm_p95']:.2f} mm p95; source observation "
+              f"{metrics['source_fidelity_chamfer_mm_mean']:.2f} mm mean")
+    print(f"failure reasons: {metrics['failure_reasons']}")
+    print(f"wrote {config.out_dir}/metrics.json")
+
+
+if __name__ == "__main__":
+    cli.run(main)

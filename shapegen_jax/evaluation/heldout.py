@@ -1,0 +1,104 @@
+"""The replay tables' test objects, and the evaluation libraries that hold them.
+
+Test objects are procedural shapes with HELDOUT_SEEDS from TEST_FIRST_SEED on (the
+correspondence benchmark takes its held-out sources from 10000; these start further
+on, so the two never share a shape). They are never used for libraries, source demos
+or tests. As in the paper's realism experiment, where the scanned test object
+`mug_white` is "used as the model from a Shape Library", each test object is added to
+the category's default library (plug-and-play: its SDF and one warp W_0j, all test
+objects of a category fitted in one vmapped batch), and ShapeGen generates onto it.
+
+A test object must be able to do the task at every test scale, or no trajectory
+could succeed and the table would measure the object, not the method: a mug's handle
+hole must let the rack peg through with room to spare, and a kettle needs a side
+handle, as every source kettle has.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from shapegen_jax.demo.synthetic import expert as E
+from shapegen_jax.demo.synthetic import world as W
+from shapegen_jax.errors import ConfigError
+from shapegen_jax.shapes import procedural
+from shapegen_jax.shapes.procedural import ProceduralShape
+from shapegen_jax.shapes.sources import matching_seeds
+
+TEST_FIRST_SEED = 12000
+WHERE = {"kettle": "handle_style=side"}
+# The peg must pass the scaled handle hole with this much room beyond the expert's
+# hang clearance (m): correspondence and alignment errors of a few millimetres are what
+# the tables measure, an object whose hole the peg barely fits is not.
+PEG_ROOM = 0.0015
+
+
+def scale_factor(shape: ProceduralShape, source: ProceduralShape, scale: float) -> float:
+    """The uniform factor generation applies to `shape` at relative scale `scale`: its
+    bbox diagonal becomes `scale` x the source's (pipeline.scaled_substitution)."""
+    return scale * float(np.linalg.norm(source.mesh.extents)) / float(
+        np.linalg.norm(shape.mesh.extents))
+
+
+def infeasible(task: str, shape: ProceduralShape, factors: Sequence[float]) -> str | None:
+    """Why `shape` cannot do `task` at one of the uniform `factors`, or None."""
+    if task in ("hang_mug", "hang_mug_hard"):
+        need = W.Rack(position=np.zeros(2)).peg_radius + E.HANG_CLEARANCE + PEG_ROOM
+        smallest = float(shape.metadata["handle_hole_radius"]) * min(factors)
+        if smallest < need:
+            return (f"handle hole radius {1e3 * smallest:.1f} mm at x{min(factors):.2f} "
+                    f"< {1e3 * need:.1f} mm")
+    if shape.category == "kettle" and shape.metadata["handle_style"] != "side":
+        return "top handle"
+    return None
+
+
+def held_out_shapes(tasks: Sequence[str], source: ProceduralShape, count: int,
+                scales: Sequence[float], first_seed: int = TEST_FIRST_SEED,
+                max_scan: int = 200) -> list[ProceduralShape]:
+    """The first `count` held-out shapes of the source's category from first_seed on
+    that every task in `tasks` can do at every scale."""
+    category = source.category
+    if first_seed not in procedural.HELDOUT_SEEDS:
+        raise ConfigError(f"test_first_seed: {first_seed} is outside HELDOUT_SEEDS "
+                          f"({procedural.HELDOUT_SEEDS.start}-{procedural.HELDOUT_SEEDS.stop - 1})")
+    out = []
+    for seed in matching_seeds(category, max_scan, first_seed, WHERE.get(category, "")):
+        shape = procedural.make_shape(category, seed)
+        factors = [scale_factor(shape, source, s) for s in scales]
+        if not any(infeasible(task, shape, factors) for task in tasks):
+            out.append(shape)
+        if len(out) == count:
+            return out
+    raise ConfigError(f"only {len(out)} of {count} {category} test shapes from seed "
+                      f"{first_seed} can do {list(tasks)} at scales {list(scales)}")
+
+
+def evaluation_library(base_dir: str | Path, shapes: Sequence[ProceduralShape],
+                       cache_root: str | Path = "cache/eval_libraries",
+                       progress: bool = True):
+    """The library at base_dir plus the test shapes (named test_<name>), built once and
+    cached under cache_root keyed by the base library's manifest and the test seeds.
+    Returns (ShapeLibrary, its directory, the test shapes' indices)."""
+    from shapegen_jax.library import ShapeLibrary
+
+    base_dir = Path(base_dir)
+    manifest = (base_dir / "manifest.json").read_text()
+    names = [f"test_{s.name}" for s in shapes]
+    key = hashlib.sha1(json.dumps([manifest, names]).encode()).hexdigest()[:16]
+    category = shapes[0].category
+    path = Path(cache_root) / f"{category}_{key}"
+    if (path / "manifest.json").is_file():
+        library = ShapeLibrary.load(path)
+    else:
+        library = ShapeLibrary.load(base_dir)
+        if progress:
+            print(f"adding {len(shapes)} test {category}s to {base_dir} -> {path}")
+        library.add_shapes(list(shapes), names=names, progress=progress)
+        library.save(path)
+    return library, path, [library.index(n) for n in names]
