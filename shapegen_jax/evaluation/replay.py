@@ -188,8 +188,11 @@ class ReplayResult:
       attach: frame the object attaches (None: never grasped).
       detach: frame the fingers start opening after the grasp (None: never).
       details: numbers that explain the verdict: "failures" (all, in time order),
-        grasp (closed width, patch, centring shift), finger penetration, collision
-        (max penetration mm and with what), the task check's numbers, "seconds".
+        "grasp" (closed width, patch, centring shift), "finger_penetration_mm",
+        "collision" (max penetration mm and with what), "task" (the task check's
+        numbers: linking number, tilt, base gap, spout offset, ...), "seconds"; their
+        scalars are repeated flat at the top level, with "message" and
+        "failure_frame" of the verdict.
     """
 
     success: bool
@@ -309,6 +312,12 @@ def replay(task: str, layout: W.Layout, obj: ReplayObject, start_pose: np.ndarra
                       key=lambda c: (c.frame, P.REASONS.index(c.reason)))
     details["failures"] = [{"frame": c.frame, "reason": c.reason,
                             "message": c.details.get("message", "")} for c in failures]
+    # Flat scalars beside the nested dicts, for summaries that keep only scalars.
+    for part in ("grasp", "collision", "task"):
+        details.update({k: v for k, v in details[part].items()
+                        if isinstance(v, (bool, int, float, str)) and k != "message"})
+    details["failure_frame"] = failures[0].frame if failures else None
+    details["message"] = failures[0].details.get("message", "") if failures else ""
     details["seconds"] = time.perf_counter() - clock
     reason = failures[0].reason if failures else None
     return ReplayResult(success=not failures, reason=reason, object_poses=poses,
