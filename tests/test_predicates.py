@@ -7,18 +7,19 @@ import pytest
 
 from shapegen_jax.demo.synthetic import expert as E
 from shapegen_jax.demo.synthetic import world as W
+from shapegen_jax.demo.synthetic.make import DEFAULT_SEEDS
 from shapegen_jax.evaluation import predicates as P
 from shapegen_jax.evaluation.replay import ReplayObject, shape_of
 
 
 @pytest.fixture(scope="module")
 def mug():
-    return ReplayObject(shape_of("mug", 6))
+    return ReplayObject(shape_of("mug", DEFAULT_SEEDS["mug"]))
 
 
 @pytest.fixture(scope="module")
 def kettle():
-    return ReplayObject(shape_of("kettle", 6))
+    return ReplayObject(shape_of("kettle", DEFAULT_SEEDS["kettle"]))
 
 
 @pytest.fixture(scope="module")
