@@ -469,7 +469,7 @@ def test_nofwa_keeps_identity_alignments(hand_demo):
         demo.num_frames, 0), atol=1e-6)
 
 
-def test_generate_quick_end_to_end(tmp_path):
+def test_generate_quick_end_to_end(tmp_path, quick_workspace):
     """experiments/generate.py --quick with no other flags: builds a tiny library and the
     built-in demo itself, writes a DP3-readable zarr, metrics and a figure."""
     import json
@@ -480,8 +480,8 @@ def test_generate_quick_end_to_end(tmp_path):
     script = Path(__file__).resolve().parents[1] / "experiments" / "generate.py"
     out, out_dir = tmp_path / "q.zarr", tmp_path / "results"
     result = subprocess.run([sys.executable, str(script), "--quick", "--out", str(out),
-                             "--out_dir", str(out_dir)], cwd=tmp_path, capture_output=True,
-                            text=True, timeout=600)
+                             "--out_dir", str(out_dir)], cwd=quick_workspace,
+                            capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     metrics = json.loads((out_dir / "metrics.json").read_text())
     assert metrics["episodes"] == 4  # 2 library shapes x 2 quick scales

@@ -12,9 +12,13 @@ from shapegen_jax.errors import ShapeGenError
 
 def run(main: Callable[[list[str]], None]) -> None:
     """absl's app.run, but a ShapeGenError ends the program with its one line on stderr
-    and exit code 1, not a traceback: bad input is the user's to fix, not a crash."""
+    and exit code 1, not a traceback: bad input is the user's to fix, not a crash.
+    JAX's persistent compilation cache is on (utils/xla_cache.py)."""
 
     def guarded(argv):
+        from shapegen_jax.utils.xla_cache import enable_compilation_cache
+
+        enable_compilation_cache()
         try:
             return main(argv)
         except ShapeGenError as error:

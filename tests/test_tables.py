@@ -1,0 +1,103 @@
+"""The replay tables: test-object feasibility, the table layout, and both scripts end
+to end with --quick (sharing one workspace, so the ablation reuses the realism run's
+libraries, demos, plugs and replays)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shapegen_jax.errors import ConfigError
+from shapegen_jax.evaluation import episodes as ep
+from shapegen_jax.evaluation.heldout import infeasible
+from shapegen_jax.evaluation.tables import _table
+from shapegen_jax.shapes.procedural import make_shape
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ["hang_mug", "hang_mug_hard", "serve_kettle", "pour_water"]
+
+
+def test_infeasible_names_the_handle_hole_and_the_top_handle():
+    mug = make_shape("mug", 1000)
+    radius = float(mug.metadata["handle_hole_radius"])
+    assert infeasible("hang_mug", mug, [1.0]) is None or radius < 0.008
+    tiny = infeasible("hang_mug", mug, [0.3, 1.0])
+    assert tiny is not None and "handle hole" in tiny and "x0.30" in tiny
+    assert infeasible("serve_kettle", mug, [0.3]) is None  # only hanging needs the hole
+    top = next(s for s in (make_shape("kettle", seed) for seed in range(1000, 1020))
+               if s.metadata["handle_style"] == "top")
+    assert infeasible("pour_water", top, [1.0]) == "top handle"
+
+
+def test_eval_config_key_follows_every_field():
+    base = ep.EvalConfig()
+    assert base.key() == ep.EvalConfig().key()
+    assert base.key() != ep.EvalConfig(scales=(1.0,)).key()
+    assert base.key() != ep.EvalConfig(test_first_seed=12001).key()
+
+
+def test_table_totals_rows_over_columns():
+    rows = {"a": {"t1": {"success": 1, "total": 2}, "t2": {"success": 3, "total": 3}},
+            "b": {"t1": {"success": 0, "total": 2}, "t2": {"success": 1, "total": 3}}}
+    lines = _table(rows, ["t1", "t2"]).splitlines()
+    assert lines[0].split("|")[-1].strip() == "total"
+    assert [line.split("|")[-1].strip() for line in lines[2:]] == ["4/5", "1/5"]
+
+
+def test_unknown_baseline_and_variant_are_config_errors():
+    with pytest.raises(ConfigError, match="unknown correspondence baseline 'sift'"):
+        ep.BaselineMapper("sift", None, None)
+    with pytest.raises(ConfigError, match="variants: unknown 'magic'"):
+        ep.run_variant(ep.EvalConfig(), None, "magic")
+
+
+@pytest.fixture
+def workspace(quick_workspace):
+    return quick_workspace
+
+
+def run_script(workspace, name, *args, timeout=600):
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / name), *args],
+                            cwd=workspace, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def test_table_realism_and_ablation_quick(workspace):
+    out = run_script(workspace, "table_realism.py", "--quick", "--out_dir", "realism")
+    realism = json.loads((workspace / "realism" / "metrics.json").read_text())
+    assert sorted(realism["tasks"]) == sorted(TASKS)
+    for task in TASKS:
+        for variant in ("shapegen", "source"):
+            cell = realism["tasks"][task][variant]
+            assert cell["total"] == 1 and 0 <= cell["success"] <= 1
+    assert realism["total"]["shapegen"]["total"] == 4
+    failed = 4 - realism["total"]["shapegen"]["success"]
+    assert sum(realism["failure_reasons"]["shapegen"].values()) == failed
+    assert realism["fidelity_frames"] > 0
+    assert np.isfinite(realism["fidelity_chamfer_mm_mean"])
+    assert np.isfinite(realism["source_fidelity_chamfer_mm_mean"])
+    assert "ShapeGen" in out.stdout and (workspace / "realism" / "table.png").is_file()
+    assert json.loads((workspace / "realism" / "config.json").read_text())["eval"][
+        "num_demos"] == 1
+
+    run_script(workspace, "table_ablation.py", "--quick", "--out_dir", "ablation")
+    ablation = json.loads((workspace / "ablation" / "metrics.json").read_text())
+    assert sorted(ablation["variants"]) == sorted(ep.VARIANTS)
+    for name, cell in ablation["variants"].items():
+        assert cell["total"] == 4, name
+        assert sum(ablation["per_task"][name][t]["success"] for t in TASKS) == cell["success"]
+    # The ablation's full and source rows are the realism run's replays (shared cache).
+    assert ablation["variants"]["full"] == realism["total"]["shapegen"]
+    assert ablation["variants"]["source"] == realism["total"]["source"]
+
+
+def test_table_bad_task_is_one_line(workspace):
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / "table_ablation.py"),
+                             "--eval_tasks", "juggle"], cwd=workspace, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1].startswith("ConfigError: eval.tasks")
