@@ -152,3 +152,15 @@ def test_rim_grasp_holds_and_fingers_on_nothing_or_at_the_tip_do_not(mug):
     sunk = P.finger_penetration(mug, start, np.stack([ee, _shifted(ee, 0.015 * ee[:3, 1])]),
                                 np.full(2, open_width))
     assert sunk[0] == 0.0 and sunk[1] > P.FINGER_PENETRATION_TOL
+
+
+def test_holding_extent_counts_the_patch_across_the_torque_axis():
+    line_along_z, line_across_x = (0.025, 0.0025), (0.002, 0.020)
+    about_x = np.array([1.0, 0.0, 0.0])   # a rim-pinched mug hanging below the pads
+    assert P.holding_extent(line_along_z, about_x) == pytest.approx(0.025)
+    assert P.holding_extent(line_across_x, about_x) == pytest.approx(0.002)  # fingertip edge
+    about_z = np.array([0.0, 0.0, 1.0])
+    assert P.holding_extent(line_across_x, about_z) == pytest.approx(0.020)
+    torsion = np.array([0.1, 1.0, 0.0])   # about the pad normal: friction, smaller extent
+    assert P.holding_extent(line_along_z, torsion) == pytest.approx(0.0025)
+    assert P.holding_extent(line_along_z, None) == pytest.approx(0.0025)

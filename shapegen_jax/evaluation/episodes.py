@@ -34,6 +34,13 @@ import numpy as np
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.utils.config_flags import to_dict
 
+# The code that decides a replay's verdict (relative to the package). The replay cache
+# is keyed by its text too, so a changed predicate reruns the tables instead of
+# reprinting stale verdicts.
+REPLAY_CODE = ("evaluation/predicates.py", "evaluation/replay.py", "evaluation/episodes.py",
+               "evaluation/fidelity.py", "generation/pipeline.py", "generation/alignment.py",
+               "generation/gripper.py", "generation/observation.py",
+               "correspondence/baselines.py")
 VARIANTS = ("full", "nofwa", "nogac", "source", "uniform_scaling", "cpd", "fpfh_nn")
 BASELINE_VARIANTS = ("uniform_scaling", "cpd", "fpfh_nn")
 
@@ -54,7 +61,16 @@ class EvalConfig:
     seed: int = 0  # demo i is made with seed + i.
 
     def key(self) -> str:
+        """Hash of the config (the eval libraries and plugs are keyed by their inputs)."""
         return hashlib.sha1(json.dumps(to_dict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+    def replay_key(self) -> str:
+        """Hash of the config and of REPLAY_CODE: what a cached replay verdict depends on."""
+        package = Path(__file__).resolve().parents[1]
+        digest = hashlib.sha1(self.key().encode())
+        for name in REPLAY_CODE:
+            digest.update((package / name).read_bytes())
+        return digest.hexdigest()[:16]
 
 
 @dataclasses.dataclass
@@ -287,7 +303,7 @@ def run_variant(config: EvalConfig, setup: TaskSetup, variant: str, progress: bo
                 fidelity=None) -> list[dict]:
     """Every episode of a task for one variant, replayed. fidelity: a FidelityMeter
     that also measures each generated episode's observations (record["fidelity"]).
-    Cached under <cache_dir>/tables/<config key>/<task>/<variant>[_fidelity<every>].json.
+    Cached under <cache_dir>/tables/<replay key>/<task>/<variant>[_fidelity<every>].json.
     Returns one record per episode."""
     from tqdm import tqdm
 
@@ -296,7 +312,7 @@ def run_variant(config: EvalConfig, setup: TaskSetup, variant: str, progress: bo
     if fidelity is not None and variant == "source":
         raise ConfigError("fidelity is measured on generated episodes, not on 'source'")
     suffix = f"_fidelity{fidelity.every}" if fidelity is not None else ""
-    path = (Path(config.cache_dir) / "tables" / config.key() / setup.task
+    path = (Path(config.cache_dir) / "tables" / config.replay_key() / setup.task
             / f"{variant}{suffix}.json")
     if path.is_file():
         return json.loads(path.read_text())

@@ -8,11 +8,11 @@ geometric question whose answer decides what gravity and contact would have done
   not_grasped  the fingers close on nothing (no object surface between the pads), or
                an open finger sinks more than FINGER_PENETRATION_TOL into the object
                before the fingers close (it would have knocked the object away).
-  dropped      the grasp does not survive transport: the contact patch on a pad is
-               smaller than MIN_PATCH along the finger or across it (a fingertip-edge
-               or corner contact, which lets the object pivot out of the pads under
-               its own weight); or, for pour_water, whose grasp is never meant to
-               open, the kettle is let go anywhere but standing on the table. An
+  dropped      the grasp does not survive transport: a pad's contact patch is too
+               small to hold the object's weight (see `holding_extent`: a fingertip
+               edge or a corner, about which the object pivots out of the pads); or,
+               for pour_water, whose grasp is never meant to open, the kettle is let
+               go anywhere but standing on the table. An
                object stopped by a prop while held (pulled out of the pads) first
                interpenetrates that prop, which `collision` reports earlier in time.
   collision    the object interpenetrates the table, rack, block or a static object by
@@ -51,7 +51,8 @@ REASONS = ("not_grasped", "dropped", "collision", "not_hung", "unstable", "misse
 PENETRATION_TOL = 2.0e-3          # object vs props / static objects (m)
 FINGER_PENETRATION_TOL = 2.0e-3   # open finger vs object before closing (m)
 CONTACT_TOL = 1.0e-3              # pad compliance: pad lines this close to the first touch
-MIN_PATCH = 3.0e-3                # smallest contact patch extent that holds the weight (m)
+MIN_PATCH = 3.0e-3                # smallest holding extent of a contact patch (m)
+TORSION_COS = np.cos(np.deg2rad(45.0))   # weight torque this close to the pad normal: torsion
 REST_GAP = 5.0e-3                 # a released kettle this far above the block top rests on it
 MAX_TILT_DEG = 10.0               # serve_kettle: largest tilt of the kettle's z axis at rest
 PAD_GRID = (9, 26)                # pad lines across (x, 2.5 mm) and along (z, 2 mm) the finger
@@ -193,20 +194,57 @@ def grasp_contact(obj, obj_pose: np.ndarray, ee_pose: np.ndarray,
                         patch, start_depth)
 
 
-def check_grasp(contact: GraspContact | None, frame: int) -> Check:
+def holding_extent(patch: tuple[float, float], torque_ee: np.ndarray | None) -> float:
+    """How much of a pad's contact patch (extent along the finger z, across it x; m)
+    resists the object's weight, whose torque about the grasp is torque_ee [3] (EE
+    frame; None: unknown).
+
+    A patch resists rotation about an axis in the pad plane with its extent
+    perpendicular to that axis: a mug pinched at its rim, closing radially, hangs with
+    a torque about the pad's x axis, which the pads' vertical line contact (along z)
+    holds, however narrow it is across x (a flat pad on a curved wall). A torque about
+    the pad normal (y: a kettle held by its handle, the body in front) is torsion,
+    which only the patch's friction holds: its smaller extent counts. Unknown or
+    negligible torque: the smaller extent counts too."""
+    along_z, across_x = patch
+    if torque_ee is None or np.linalg.norm(torque_ee) < 1e-9:
+        return min(along_z, across_x)
+    axis = np.asarray(torque_ee, float) / np.linalg.norm(torque_ee)
+    if abs(axis[1]) > TORSION_COS:
+        return min(along_z, across_x)
+    in_plane = np.array([axis[0], axis[2]]) / np.hypot(axis[0], axis[2])
+    # Extent of the patch's bounding box along the in-plane perpendicular (-a_z, a_x).
+    return float(abs(in_plane[1]) * across_x + abs(in_plane[0]) * along_z)
+
+
+def weight_torque(obj, obj_pose: np.ndarray, ee_pose: np.ndarray) -> np.ndarray:
+    """Direction-carrying torque of the object's weight about the TCP, in the EE frame
+    [3] (per unit mass and g; m): (centre of mass - TCP) x down."""
+    com = W.apply(obj_pose, np.asarray(obj.center_of_mass, float)[None])[0]
+    torque_b = np.cross(com - ee_pose[:3, 3], np.array([0.0, 0.0, -1.0]))
+    return ee_pose[:3, :3].T @ torque_b
+
+
+def check_grasp(contact: GraspContact | None, frame: int,
+                torque_ee: np.ndarray | None = None) -> Check:
     """not_grasped when the fingers close on nothing (contact None: they never closed);
-    dropped when a pad's contact patch is under MIN_PATCH along or across the finger."""
+    dropped when a pad's holding extent (`holding_extent`, for the weight's torque
+    torque_ee [3], EE frame) is under MIN_PATCH."""
     if contact is None:
         return fail("not_grasped", frame, message="the fingers never close with object "
                     "surface between the pads")
+    holding = [holding_extent(p, torque_ee) for p in contact.patch] if contact.between \
+        else [0.0, 0.0]
     info = {"closed_width_mm": 1e3 * contact.closed_width,
             "patch_mm": [[1e3 * v for v in p] for p in contact.patch],
+            "holding_mm": 1e3 * float(min(holding)),
             "centring_shift_mm": 1e3 * float(np.linalg.norm(contact.shift))}
     if not contact.between:
         return fail("not_grasped", frame, message="the fingers close on nothing", **info)
-    if contact.min_patch < MIN_PATCH:
-        return fail("dropped", frame, message=f"marginal grasp: contact patch "
-                    f"{1e3 * contact.min_patch:.1f} mm < {1e3 * MIN_PATCH:.0f} mm", **info)
+    if min(holding) < MIN_PATCH:
+        return fail("dropped", frame, message=f"marginal grasp: the contact patch holds "
+                    f"the weight over {1e3 * min(holding):.1f} mm < {1e3 * MIN_PATCH:.0f} mm",
+                    **info)
     return passed(**info)
 
 

@@ -255,7 +255,13 @@ def replay(task: str, layout: W.Layout, obj: ReplayObject, start_pose: np.ndarra
             attach, contact, grasp_segment = seg[1], c, seg
             break
     last_close = segments[-1][1] if segments else num - 1
-    grasp_check = P.check_grasp(contact, attach if attach is not None else last_close)
+    torque = None
+    if contact is not None and contact.between:
+        centred = start_pose.copy()
+        centred[:3, 3] += contact.shift
+        torque = P.weight_torque(obj, centred, actions[attach])
+    grasp_check = P.check_grasp(contact, attach if attach is not None else last_close,
+                                torque)
     checks.append(grasp_check)
     details["grasp"] = grasp_check.details
 
