@@ -172,13 +172,23 @@ def default_library(config: EvalConfig, category: str, progress: bool = True) ->
 _LIBRARIES: dict = {}
 
 
-def _eval_library(config: EvalConfig, category: str, source_shape, tasks, progress):
-    """(library, test indices, name -> ProceduralShape), one per category and run."""
+def _eval_library(config: EvalConfig, category: str, progress: bool):
+    """(library, test indices, name -> ProceduralShape), one per category and run.
+
+    The test set of a category does not depend on which tasks run: it is the first
+    num_test_shapes held-out shapes that every task of the category (expert
+    TASK_CATEGORY) can do at every scale, judged against the category's default source
+    shape, so pour_water's test mugs are the hang tasks' test mugs."""
+    from shapegen_jax.demo.synthetic import expert as E
+    from shapegen_jax.demo.synthetic.make import DEFAULT_SEEDS
     from shapegen_jax.evaluation.heldout import evaluation_library, held_out_shapes
+    from shapegen_jax.shapes import procedural
 
     key = (config.key(), category)
     if key not in _LIBRARIES:
-        shapes = held_out_shapes(tasks, source_shape, config.num_test_shapes, config.scales,
+        tasks = [t for t in E.TASKS if E.TASK_CATEGORY[t] == category]
+        source = procedural.make_shape(category, DEFAULT_SEEDS[category])
+        shapes = held_out_shapes(tasks, source, config.num_test_shapes, config.scales,
                                  config.test_first_seed)
         library, _, indices = evaluation_library(
             default_library(config, category, progress), shapes,
@@ -194,20 +204,15 @@ def prepare_task(config: EvalConfig, task: str, progress: bool = True) -> TaskSe
     from shapegen_jax.demo.synthetic import expert as E
     from shapegen_jax.demo.synthetic.make import load_world
     from shapegen_jax.generation.pipeline import anchor_objects
-    from shapegen_jax.shapes import procedural
 
     if task not in E.TASKS:
         raise ConfigError(f"tasks: unknown '{task}'; known: " + ", ".join(E.TASKS))
     paths = source_demos(config, task, progress)
     demos = [load_demo(p) for p in paths]
     worlds = [load_world(p) for p in paths]
-    record = worlds[0][1]
-    name = record["gripped"]
+    name = worlds[0][1]["gripped"]
     category = E.TASK_CATEGORY[task]
-    source = procedural.make_shape(category, int(record["objects"][name]["seed"]))
-    same_category = [t for t in config.tasks if E.TASK_CATEGORY[t] == category]
-    library, indices, shapes = _eval_library(config, category, source, same_category,
-                                             progress)
+    library, indices, shapes = _eval_library(config, category, progress)
     plug_cache = Path(config.cache_dir) / "plugs"
     plugged = library.plug(demos[0].objects[name].mesh, name=f"{name}_scan",
                            progress=progress, cache_dir=plug_cache)
@@ -218,11 +223,7 @@ def prepare_task(config: EvalConfig, task: str, progress: bool = True) -> TaskSe
     if anchors:
         anchor = anchors[0]
         anchor_category = demos[0].annotation.objects[anchor].category
-        anchor_source = procedural.make_shape(anchor_category,
-                                              int(record["objects"][anchor]["seed"]))
-        hang = [t for t in config.tasks if E.TASK_CATEGORY[t] == anchor_category]
-        a_library, a_indices, a_shapes = _eval_library(config, anchor_category, anchor_source,
-                                                       hang or [task], progress)
+        a_library, a_indices, a_shapes = _eval_library(config, anchor_category, progress)
         setup.anchor_name = anchor
         setup.anchor_library, setup.anchor_indices = a_library, a_indices
         setup.shapes.update(a_shapes)
