@@ -100,6 +100,7 @@ class TaskSetup:
     anchor_indices: list[int] = dataclasses.field(default_factory=list)
     anchor_plugged: object = None
     mappers: dict = dataclasses.field(default_factory=dict)
+    inputs_key: str = ""  # hash of the demos' world.json and actions and the libraries' shapes
 
 
 class BaselineMapper:
@@ -218,7 +219,8 @@ def prepare_task(config: EvalConfig, task: str, progress: bool = True) -> TaskSe
                            progress=progress, cache_dir=plug_cache)
     setup = TaskSetup(task=task, demos=demos, worlds=[w for w, _ in worlds], object_name=name,
                       anchor_name=None, library=library, test_indices=indices,
-                      shapes=dict(shapes), plugged=plugged)
+                      shapes=dict(shapes), plugged=plugged,
+                      inputs_key=_inputs_key(paths, demos, library))
     anchors = anchor_objects(demos[0], name)
     if anchors:
         anchor = anchors[0]
@@ -231,6 +233,19 @@ def prepare_task(config: EvalConfig, task: str, progress: bool = True) -> TaskSe
                                               name=f"{anchor}_scan", progress=progress,
                                               cache_dir=plug_cache)
     return setup
+
+
+def _inputs_key(paths, demos, library) -> str:
+    """What a task's verdicts depend on beyond config and code: the demos (world.json,
+    actions, gripper widths) and the library's shapes, so remade demos or a rebuilt
+    library are not answered from the replay cache."""
+    digest = hashlib.sha1()
+    for path, demo in zip(paths, demos):
+        digest.update((Path(path) / "world.json").read_bytes())
+        digest.update(np.ascontiguousarray(demo.actions, np.float64).tobytes())
+        digest.update(np.ascontiguousarray(demo.gripper, np.float64).tobytes())
+    digest.update(json.dumps(library.names).encode())
+    return digest.hexdigest()[:12]
 
 
 def _mappers(setup: TaskSetup, variant: str):
@@ -304,7 +319,8 @@ def run_variant(config: EvalConfig, setup: TaskSetup, variant: str, progress: bo
                 fidelity=None) -> list[dict]:
     """Every episode of a task for one variant, replayed. fidelity: a FidelityMeter
     that also measures each generated episode's observations (record["fidelity"]).
-    Cached under <cache_dir>/tables/<replay key>/<task>/<variant>[_fidelity<every>].json.
+    Cached under <cache_dir>/tables/<replay key>/<task>_<inputs key>/
+    <variant>[_fidelity<every>].json.
     Returns one record per episode."""
     from tqdm import tqdm
 
@@ -313,8 +329,8 @@ def run_variant(config: EvalConfig, setup: TaskSetup, variant: str, progress: bo
     if fidelity is not None and variant == "source":
         raise ConfigError("fidelity is measured on generated episodes, not on 'source'")
     suffix = f"_fidelity{fidelity.every}" if fidelity is not None else ""
-    path = (Path(config.cache_dir) / "tables" / config.replay_key() / setup.task
-            / f"{variant}{suffix}.json")
+    path = (Path(config.cache_dir) / "tables" / config.replay_key()
+            / f"{setup.task}_{setup.inputs_key}" / f"{variant}{suffix}.json")
     if path.is_file():
         return json.loads(path.read_text())
     records = []
