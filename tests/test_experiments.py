@@ -53,8 +53,9 @@ def test_bad_flag_value_gives_one_clear_line(tmp_path):
     assert "Traceback" not in result.stderr
 
 
-def test_train_library_quick(tmp_path):
-    library_dir = tmp_path / "lib"
+def test_train_library_quick(tmp_path, quick_workspace):
+    # Where generate.py --quick looks for its tiny library: the later quick runs reuse it.
+    library_dir = quick_workspace / "libraries" / "quick" / "mug"
     run_script("train_library.py", "--quick", f"--out={library_dir}",
                f"--out_dir={tmp_path / 'results'}")
     metrics = json.loads((tmp_path / "results" / "metrics.json").read_text())

@@ -12,7 +12,7 @@ from shapegen_jax.library import LibraryConfig, ShapeLibrary
 from shapegen_jax.models.sdf import SDFModelConfig
 from shapegen_jax.models.warp import WarpModelConfig
 from shapegen_jax.shapes.sdf_samples import SDFSampleConfig, signed_distance
-from shapegen_jax.shapes.sources import resolve_shapes
+from shapegen_jax.shapes.sources import as_record, resolve_shapes
 from shapegen_jax.training.fit_sdf import SDFFitConfig
 from shapegen_jax.training.fit_warp import WarpFitConfig
 
@@ -58,8 +58,21 @@ def test_build_orders_template_first_and_stacks(library):
         assert leaf.shape[0] == 3
 
 
-def test_map_points_vmapped_over_j_equals_single_calls(library):
-    plugged = library.plug(ellipsoid([0.055, 0.05, 0.045]), progress=False)
+PLUGGED_BLOB = [0.05, 0.055, 0.05]
+
+
+@pytest.fixture(scope="module")
+def plug_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("plugs")
+
+
+@pytest.fixture(scope="module")
+def plugged(library, plug_cache):
+    """One plugged shape for every test that maps points (a plug trains a warp)."""
+    return library.plug(ellipsoid(PLUGGED_BLOB), progress=False, cache_dir=plug_cache)
+
+
+def test_map_points_vmapped_over_j_equals_single_calls(library, plugged):
     points = plugged.record.mesh.vertices[:50]
     both = plugged.map_points(points, [1, 2])
     for j in (1, 2):
@@ -88,29 +101,31 @@ def test_add_shape_leaves_other_parameters_bit_identical(library):
         np.testing.assert_array_equal(old, np.asarray(new[:3]))
 
 
-def test_save_load_round_trip_gives_identical_map_points(library, tmp_path):
-    plugged = library.plug(ellipsoid([0.05, 0.055, 0.05]), progress=False)
+def test_save_load_round_trip_gives_identical_map_points(library, plugged, tmp_path):
     points = plugged.record.mesh.vertices[:40]
     expected = plugged.map_points(points, [0, 1, 2])
     library.save(tmp_path / "lib")
     loaded = ShapeLibrary.load(tmp_path / "lib")
     assert loaded.names == library.names and loaded.category == "blob"
-    plugged.library = loaded
-    np.testing.assert_array_equal(plugged.map_points(points, [0, 1, 2]), expected)
+    reloaded = dataclasses.replace(plugged, library=loaded)
+    np.testing.assert_array_equal(reloaded.map_points(points, [0, 1, 2]), expected)
     np.testing.assert_array_equal(
         loaded.map_from_template(points, 2), library.map_from_template(points, 2))
 
 
-def test_plug_cache_reuses_the_warp_and_misses_on_another_shape(library, tmp_path):
-    blob = ellipsoid([0.05, 0.055, 0.05])
-    first = library.plug(blob, progress=False, cache_dir=tmp_path)
-    again = library.plug(blob, progress=False, cache_dir=tmp_path)
-    assert not first.cached and again.cached and len(list(tmp_path.iterdir())) == 1
-    points = first.record.mesh.vertices[:40]
+def test_plug_cache_reuses_the_warp_and_misses_on_another_shape(library, plugged,
+                                                                 plug_cache):
+    again = library.plug(ellipsoid(PLUGGED_BLOB), progress=False, cache_dir=plug_cache)
+    assert not plugged.cached and again.cached and len(list(plug_cache.iterdir())) == 1
+    points = plugged.record.mesh.vertices[:40]
     np.testing.assert_array_equal(again.map_points(points, [1, 2]),
-                                  first.map_points(points, [1, 2]))
-    other = library.plug(ellipsoid([0.06, 0.05, 0.05]), progress=False, cache_dir=tmp_path)
-    assert not other.cached and len(list(tmp_path.iterdir())) == 2
+                                  plugged.map_points(points, [1, 2]))
+    key = library._plug_key(plugged.record)
+    other = as_record(ellipsoid([0.06, 0.05, 0.05]), name=plugged.record.name,
+                      category="blob")
+    assert library._plug_key(other) != key
+    renamed = as_record(ellipsoid(PLUGGED_BLOB), name="another", category="blob")
+    assert library._plug_key(renamed) != key
 
 
 def test_not_a_library_and_corrupt_checkpoint(library, tmp_path):

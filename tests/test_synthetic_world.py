@@ -206,11 +206,13 @@ def test_expert_trajectories_are_smooth_and_collision_free(task, mug, kettle, st
         assert water[2] < 0.0                                       # pointing downward
 
 
-def test_quick_demos_load(tmp_path):
+def test_quick_demos_load(quick_workspace):
     from shapegen_jax.demo.format import load_demo
 
+    # In the shared workspace's demos/quick, where the quick table runs look for them.
     for task in ("hang_mug", "pour_water"):
-        config = MakeDemoConfig(task=task, out_dir=str(tmp_path), **QUICK)
+        config = MakeDemoConfig(task=task, out_dir=str(quick_workspace / "demos" / "quick"),
+                                **QUICK)
         metrics = run_make_demo(config, progress=False)
         demo = load_demo(metrics["demos"][0], library_categories=["mug", "kettle"])
         assert demo.num_frames == metrics["frames"][0] > 10

@@ -92,12 +92,13 @@ def test_reuse_committed_metrics(tmp_path):
             progress=False)
 
 
-def test_table_runtime_quick(tmp_path):
+def test_table_runtime_quick(tmp_path, quick_workspace):
     """The script measures everything end to end with tiny configs."""
     result = subprocess.run([sys.executable, str(ROOT / "experiments" / "table_runtime.py"),
                              "--quick", f"--out_dir={tmp_path}",
                              f"--library_out={tmp_path / 'library'}"],
-                            cwd=ROOT, capture_output=True, text=True, timeout=300)
+                            cwd=quick_workspace, capture_output=True, text=True,
+                            timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     for key in ("t_sdf_s", "t_wrp_s", "t_plug_s", "t_gen_s_per_demo"):

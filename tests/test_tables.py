@@ -17,7 +17,7 @@ from shapegen_jax.evaluation.tables import _table
 from shapegen_jax.shapes.procedural import make_shape
 
 ROOT = Path(__file__).resolve().parents[1]
-TASKS = ["hang_mug", "hang_mug_hard", "serve_kettle", "pour_water"]
+QUICK_TASKS = ["hang_mug", "pour_water"]
 
 
 def test_infeasible_names_the_handle_hole_and_the_top_handle():
@@ -69,13 +69,13 @@ def run_script(workspace, name, *args, timeout=600):
 def test_table_realism_and_ablation_quick(workspace):
     out = run_script(workspace, "table_realism.py", "--quick", "--out_dir", "realism")
     realism = json.loads((workspace / "realism" / "metrics.json").read_text())
-    assert sorted(realism["tasks"]) == sorted(TASKS)
-    for task in TASKS:
+    assert sorted(realism["tasks"]) == sorted(QUICK_TASKS)
+    for task in QUICK_TASKS:
         for variant in ("shapegen", "source"):
             cell = realism["tasks"][task][variant]
             assert cell["total"] == 1 and 0 <= cell["success"] <= 1
-    assert realism["total"]["shapegen"]["total"] == 4
-    failed = 4 - realism["total"]["shapegen"]["success"]
+    assert realism["total"]["shapegen"]["total"] == 2
+    failed = 2 - realism["total"]["shapegen"]["success"]
     assert sum(realism["failure_reasons"]["shapegen"].values()) == failed
     assert realism["fidelity_frames"] > 0
     assert np.isfinite(realism["fidelity_chamfer_mm_mean"])
@@ -88,8 +88,9 @@ def test_table_realism_and_ablation_quick(workspace):
     ablation = json.loads((workspace / "ablation" / "metrics.json").read_text())
     assert sorted(ablation["variants"]) == sorted(ep.VARIANTS)
     for name, cell in ablation["variants"].items():
-        assert cell["total"] == 4, name
-        assert sum(ablation["per_task"][name][t]["success"] for t in TASKS) == cell["success"]
+        assert cell["total"] == 2, name
+        assert sum(ablation["per_task"][name][t]["success"]
+                   for t in QUICK_TASKS) == cell["success"]
     # The ablation's full and source rows are the realism run's replays (shared cache).
     assert ablation["variants"]["full"] == realism["total"]["shapegen"]
     assert ablation["variants"]["source"] == realism["total"]["source"]

@@ -23,8 +23,10 @@ from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.episodes import EvalConfig
 from shapegen_jax.utils.config_flags import save_json, to_dict
 
-# --quick for both tables: one tiny demo per task, one test shape, one scale.
+# --quick for both tables: one tiny demo of one mug and one kettle task (pour_water: both
+# libraries and the substituted anchor), one test shape, one scale.
 QUICK = {
+    "eval.tasks": ("hang_mug", "pour_water"),
     "eval.quick_inputs": True,
     "eval.num_demos": 1,
     "eval.num_test_shapes": 1,
