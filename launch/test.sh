@@ -4,7 +4,9 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 bash launch/setup.sh || exit 1
-.venv/bin/python -m pytest -q tests "$@"
+# One worker per core (at most 4), whole files per worker: most of a test's time is XLA
+# compilation, which uses one core.
+.venv/bin/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile tests "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then
   echo "no tests were collected: failing" >&2
