@@ -26,6 +26,7 @@ import numpy as np
 from shapegen_jax.demo.synthetic import expert as E
 from shapegen_jax.demo.synthetic import world as W
 from shapegen_jax.errors import ConfigError
+from shapegen_jax.generation.pipeline import relative_scale_factor
 from shapegen_jax.shapes import procedural
 from shapegen_jax.shapes.procedural import ProceduralShape
 from shapegen_jax.shapes.sources import matching_seeds
@@ -36,13 +37,6 @@ WHERE = {"kettle": "handle_style=side"}
 # hang clearance (m): correspondence and alignment errors of a few millimetres are what
 # the tables measure, an object whose hole the peg barely fits is not.
 PEG_ROOM = 0.0015
-
-
-def scale_factor(shape: ProceduralShape, source: ProceduralShape, scale: float) -> float:
-    """The uniform factor generation applies to `shape` at relative scale `scale`: its
-    bbox diagonal becomes `scale` x the source's (pipeline.scaled_substitution)."""
-    return scale * float(np.linalg.norm(source.mesh.extents)) / float(
-        np.linalg.norm(shape.mesh.extents))
 
 
 def infeasible(task: str, shape: ProceduralShape, factors: Sequence[float]) -> str | None:
@@ -70,7 +64,7 @@ def held_out_shapes(tasks: Sequence[str], source: ProceduralShape, count: int,
     out = []
     for seed in matching_seeds(category, max_scan, first_seed, WHERE.get(category, "")):
         shape = procedural.make_shape(category, seed)
-        factors = [scale_factor(shape, source, s) for s in scales]
+        factors = [relative_scale_factor(shape.mesh, source.mesh, s) for s in scales]
         if not any(infeasible(task, shape, factors) for task in tasks):
             out.append(shape)
         if len(out) == count:

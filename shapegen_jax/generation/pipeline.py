@@ -389,18 +389,24 @@ def mapped_point_sets(demo, object_name: str, anchored_by: str | None = None
     return sets
 
 
+def relative_scale_factor(mesh_j: trimesh.Trimesh, mesh_a: trimesh.Trimesh,
+                          scale: float) -> float:
+    """The uniform factor that makes mesh_j's bbox diagonal `scale` x mesh_a's."""
+    return scale * float(np.linalg.norm(mesh_a.extents)) / float(
+        np.linalg.norm(mesh_j.extents))
+
+
 def scaled_substitution(plugged, j: int, scale: float, demo, object_name: str,
                         mapped: np.ndarray, anchored_by: str | None = None) -> Substitution:
     """Library shape j scaled so its bbox diagonal is `scale` x that of S_a, uniformly
     about its canonical origin (which keeps its base on z = 0 and its body axis); the
     mapped keypoints scale with it. mapped: [M, 3] W_aj of the stacked
     `mapped_point_sets(demo, object_name, anchored_by)`. For an anchor object the anchor
-    points go to `anchor_points` of the returned substitution (attach it to the main
-    one with dataclasses.replace(main, anchor=...), see `attach_anchor`)."""
+    points go to `anchor_points` of the returned substitution (`attach_anchor` joins it
+    to the main one)."""
     library = plugged.library
     record = library.records[j]
-    diagonal_a = float(np.linalg.norm(plugged.record.mesh.extents))
-    factor = scale * diagonal_a / float(np.linalg.norm(record.mesh.extents))
+    factor = relative_scale_factor(record.mesh, plugged.record.mesh, scale)
     mesh = record.mesh.copy()
     mesh.apply_scale(factor)
     sizes = [len(p) for p in mapped_point_sets(demo, object_name, anchored_by)]
