@@ -8,22 +8,20 @@ Writes results/bench_generate/metrics.json: fps, seconds_per_demo (300 frames),
 peak_rss_mb, device, the RSS after every episode and each sampler's time and coverage.
 """
 
-from absl import flags
-
-from shapegen_jax.generation.bench import QUICK, BenchGenerateConfig, run_bench_generate
+from shapegen_jax.runs import bench_generate
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(BenchGenerateConfig)
+define_run_flags(bench_generate.BenchGenerateConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(BenchGenerateConfig, quick=QUICK)
-    metrics = run_bench_generate(config, quick=flags.FLAGS.quick)
+    config, workspace = run_from_flags(bench_generate.BenchGenerateConfig, bench_generate.QUICK)
+    metrics = bench_generate.run(config, workspace)
     print(f"fps={metrics['fps']:.1f} seconds_per_demo={metrics['seconds_per_demo']:.1f} "
           f"peak_rss_mb={metrics['peak_rss_mb']:.0f} device={metrics['device']}")
-    print(f"wrote {config.out_dir}/metrics.json")
+    print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

@@ -15,22 +15,21 @@ import os
 # threads (measured: 1000x1000 solves 2.7x slower with 2 threads than 1) oversubscribe.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from shapegen_jax.correspondence.benchmark import (QUICK, CorrespondenceConfig,  # noqa: E402
-                                                   format_table, run_correspondence)
+from shapegen_jax.runs import eval_correspondence  # noqa: E402
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags  # noqa: E402
 from shapegen_jax.utils import cli  # noqa: E402
-from shapegen_jax.utils.config_flags import (config_from_flags,  # noqa: E402
-                                             define_experiment_flags)
 
-define_experiment_flags(CorrespondenceConfig)
+define_run_flags(eval_correspondence.CorrespondenceConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(CorrespondenceConfig, quick=QUICK)
-    metrics = run_correspondence(config)
-    print(format_table(metrics))
+    config, workspace = run_from_flags(eval_correspondence.CorrespondenceConfig,
+                                       eval_correspondence.QUICK)
+    metrics = eval_correspondence.run(config, workspace)
+    print(eval_correspondence.format_table(metrics))
     print(f"seconds_total={metrics['seconds_total']:.1f}; wrote "
-          f"{config.results_dir()}/metrics.json")
+          f"{config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

@@ -7,24 +7,24 @@
 Writes metrics.json, config.json and reconstructions.png into --out_dir.
 """
 
-from shapegen_jax.evaluation.sdf_benchmark import QUICK, FitSDFsConfig, run_fit_sdfs
+from shapegen_jax.runs import fit_sdfs
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(FitSDFsConfig)
+define_run_flags(fit_sdfs.FitSDFsConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(FitSDFsConfig, quick=QUICK)
-    metrics = run_fit_sdfs(config)
+    config, workspace = run_from_flags(fit_sdfs.FitSDFsConfig, fit_sdfs.QUICK)
+    metrics = fit_sdfs.run(config, workspace)
     print(f"chamfer_l1_mm_mean={metrics['chamfer_l1_mm_mean']:.3f} "
           f"chamfer_l1_mm_max={metrics['chamfer_l1_mm_max']:.3f} "
           f"sdf_mae_mm_mean={metrics['sdf_mae_mm_mean']:.3f} "
           f"normal_consistency_mean={metrics['normal_consistency_mean']:.4f} "
           f"seconds_per_shape={metrics['seconds_per_shape']:.1f} "
           f"speedup={metrics['vmapped_vs_loop_speedup']}")
-    print(f"wrote {config.out_dir}/metrics.json")
+    print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

@@ -12,24 +12,22 @@ demo; the library with train_library.py's defaults, or its --quick settings).
 Writes the zarr to --out and metrics.json, config.json, generated.png/.gif to --out_dir.
 """
 
-from absl import flags
-
-from shapegen_jax.generation.pipeline import QUICK, GenerateConfig, run_generate
+from shapegen_jax.runs import generate
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(GenerateConfig)
+define_run_flags(generate.GenerateConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(GenerateConfig, quick=QUICK)
-    metrics = run_generate(config, quick=flags.FLAGS.quick)
+    config, workspace = run_from_flags(generate.GenerateConfig, generate.QUICK)
+    metrics = generate.run(config, workspace)
     print(f"{metrics['episodes']} episodes, {metrics['frames']} frames of "
           f"{metrics['num_points']} points from {metrics['demo']} ({metrics['object']}) -> "
           f"{metrics['zarr']}; {metrics['fps']:.1f} frames/s "
           f"(plug {metrics['seconds_plug']:.1f} s)")
-    print(f"wrote {config.results_dir()}/metrics.json")
+    print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

@@ -8,18 +8,18 @@ Writes <out_dir>/<task>_<i> (i < num_demos): a source-demo folder (depth, masks,
 actions, gripper widths, empty depth, mesh, annotation.json) plus world.json.
 """
 
-from shapegen_jax.demo.synthetic.make import QUICK, MakeDemoConfig, run_make_demo
+from shapegen_jax.runs import make_demo
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(MakeDemoConfig)
+define_run_flags(make_demo.MakeDemoConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(MakeDemoConfig, quick=QUICK)
-    metrics = run_make_demo(config)
-    print(f"{len(metrics['demos'])} {config.task} demos in {config.out_dir}: frames "
+    config, workspace = run_from_flags(make_demo.MakeDemoConfig, make_demo.QUICK)
+    metrics = make_demo.run(config, workspace)
+    print(f"{len(metrics['demos'])} {config.task} demos in {config.demos_dir(workspace)}: frames "
           f"{metrics['frames']}; {1000 * metrics['seconds_per_frame']:.1f} ms per frame "
           "(render + write)")
 

@@ -9,20 +9,20 @@ per_task, failure_reasons) and table.png. Shares its replay cache with
 table_realism.py (same --eval_* flags: the full and source rows are reused).
 """
 
-from shapegen_jax.evaluation.tables import QUICK, TableAblationConfig, run_table_ablation
+from shapegen_jax.runs import table_ablation
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(TableAblationConfig)
+define_run_flags(table_ablation.TableAblationConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(TableAblationConfig, quick=QUICK)
-    metrics = run_table_ablation(config)
+    config, workspace = run_from_flags(table_ablation.TableAblationConfig, table_ablation.QUICK)
+    metrics = table_ablation.run(config, workspace)
     print(metrics["table"])
     print(f"failure reasons: {metrics['failure_reasons']}")
-    print(f"wrote {config.out_dir}/metrics.json")
+    print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

@@ -9,17 +9,17 @@ total, fidelity_chamfer_mm_mean/p95, source_fidelity_chamfer_mm_mean, failure_re
 and table.png.
 """
 
-from shapegen_jax.evaluation.tables import QUICK, TableRealismConfig, run_table_realism
+from shapegen_jax.runs import table_realism
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(TableRealismConfig)
+define_run_flags(table_realism.TableRealismConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(TableRealismConfig, quick=QUICK)
-    metrics = run_table_realism(config)
+    config, workspace = run_from_flags(table_realism.TableRealismConfig, table_realism.QUICK)
+    metrics = table_realism.run(config, workspace)
     print(metrics["table"])
     if metrics["fidelity_frames"]:
         print(f"observation fidelity (Chamfer to ground-truth renders, "
@@ -28,7 +28,7 @@ def main(argv):
               f"{metrics['fidelity_chamfer_mm_p95']:.2f} mm p95; source observation "
               f"{metrics['source_fidelity_chamfer_mm_mean']:.2f} mm mean")
     print(f"failure reasons: {metrics['failure_reasons']}")
-    print(f"wrote {config.out_dir}/metrics.json")
+    print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

@@ -11,31 +11,30 @@ the paper's RTX A6000 ones. Writes metrics.json, config.json, costs.png and
 bench_generate/ into --out_dir.
 """
 
-from absl import flags
-
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.evaluation.runtime import (QUICK, TableRuntimeConfig, cost_table_text,
-                                             run_table_runtime, runtime_table)
+from shapegen_jax.evaluation import cost_model
+from shapegen_jax.runs import table_runtime
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(TableRuntimeConfig)
+define_run_flags(table_runtime.TableRuntimeConfig)
 
 
 def main(argv):
     del argv
     try:
-        config = config_from_flags(TableRuntimeConfig, quick=QUICK)
+        config, workspace = run_from_flags(table_runtime.TableRuntimeConfig,
+                                           table_runtime.QUICK)
     except ValueError as error:  # a list flag item of the wrong type, e.g. --n_shapes=5,x
         if isinstance(error, ConfigError):
             raise
         raise ConfigError(f"bad flag value: {error}") from None
-    metrics = run_table_runtime(config, quick=flags.FLAGS.quick)
+    metrics = table_runtime.run(config, workspace)
     print()
-    print(runtime_table(metrics))
+    print(cost_model.runtime_table(metrics))
     print()
-    print(cost_table_text(metrics))
-    print(f"wrote {config.out_dir}/metrics.json")
+    print(cost_model.cost_table_text(metrics))
+    print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

@@ -8,22 +8,22 @@ Writes the library to --out (default libraries/<category>/) and metrics.json,
 config.json and library.png to --out_dir (default results/train_library_<category>/).
 """
 
-from shapegen_jax.library.curation import QUICK, TrainLibraryConfig, run_train_library
+from shapegen_jax.runs import train_library
+from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
 from shapegen_jax.utils import cli
-from shapegen_jax.utils.config_flags import config_from_flags, define_experiment_flags
 
-define_experiment_flags(TrainLibraryConfig)
+define_run_flags(train_library.TrainLibraryConfig)
 
 
 def main(argv):
     del argv
-    config = config_from_flags(TrainLibraryConfig, quick=QUICK)
-    metrics = run_train_library(config)
+    config, workspace = run_from_flags(train_library.TrainLibraryConfig, train_library.QUICK)
+    metrics = train_library.run(config, workspace)
     print(f"library {metrics['library']}: {metrics['num_shapes']} shapes, template "
           f"{metrics['template']}; seconds_total={metrics['seconds_total']:.1f} "
           f"seconds_sdf={metrics['seconds_sdf']:.1f} "
           f"seconds_per_warp={metrics['seconds_per_warp']:.1f}")
-    print(f"wrote {config.results_dir()}/metrics.json")
+    print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 
 if __name__ == "__main__":

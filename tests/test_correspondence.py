@@ -11,8 +11,8 @@ import trimesh
 
 from shapegen_jax.correspondence import (CPDConfig, FPFHConfig, PreparedShape, cpd, fpfh_nn,
                                          nonrigid_cpd, uniform_scaling)
-from shapegen_jax.correspondence.benchmark import (SUMMARY_KEYS, balanced_accuracy,
-                                                   part_correct, point_errors)
+from shapegen_jax.correspondence.metrics import (SUMMARY_KEYS, balanced_accuracy,
+                                                 part_correct, point_errors)
 from shapegen_jax.shapes import procedural
 from shapegen_jax.shapes.sources import from_procedural, from_trimesh
 
@@ -107,11 +107,13 @@ def test_eval_correspondence_quick_writes_metrics(tmp_path):
     assert tuple(metrics["methods"]) == names
     for name in names:
         entry = metrics["methods"][name]
-        for key in ("kp_err_mm_mean", "kp_err_pct_mean", "dense_err_mm_mean",
-                    "part_correct_rate", "kettle_part_transfer_acc", "seconds"):
-            assert key in entry
-        assert set(SUMMARY_KEYS) <= set(entry["per_category"]["mug"])
-        assert entry["kp_err_mm_mean"] > 0 and 0 <= entry["part_correct_rate"] <= 1
+        assert entry["kp_err_mm_mean"] > 0 and entry["kp_err_pct_mean"] > 0
+        assert entry["dense_err_mm_mean"] > 0 and entry["seconds"] >= 0
+        assert 0 <= entry["part_correct_rate"] <= 1
+        summary = entry["per_category"]["mug"]
+        assert set(SUMMARY_KEYS) <= set(summary)
+        assert summary["kp_err_mm_median"] > 0 and summary["num_pairs"] == 1
+        assert summary["kp_err_mm_mean"] == pytest.approx(entry["kp_err_mm_mean"])
         assert "handle_outer_apex" in entry["per_keypoint"]["mug"]
         if SHARED_KETTLES.exists():
             assert 0 <= entry["kettle_part_transfer_acc"] <= 1

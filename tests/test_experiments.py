@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,11 +22,12 @@ def run_script(name: str, *args: str, timeout: int = 300) -> subprocess.Complete
 def test_fit_sdfs_quick(tmp_path):
     run_script("fit_sdfs.py", "--quick", f"--out_dir={tmp_path}", "--seed=1")
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    for key in ("chamfer_l1_mm_mean", "chamfer_l1_mm_max", "sdf_mae_mm_mean",
-                "normal_consistency_mean", "seconds_per_shape", "vmapped_vs_loop_speedup",
-                "num_shapes", "device"):
-        assert key in metrics
     assert metrics["num_shapes"] == 2
+    assert 0 < metrics["chamfer_l1_mm_mean"] <= metrics["chamfer_l1_mm_max"]
+    assert 0 < metrics["sdf_mae_mm_mean"] < 10
+    assert 0.5 < metrics["normal_consistency_mean"] <= 1.0
+    assert metrics["seconds_per_shape"] > 0 and metrics["vmapped_vs_loop_speedup"] > 0
+    assert metrics["device"].startswith(("cpu", "gpu", "tpu"))
     # Even a 40-step fit finds a surface of the right size: a lost fit is centimetres off.
     assert 0 < metrics["chamfer_l1_mm_mean"] < 10
     config = json.loads((tmp_path / "config.json").read_text())
@@ -59,9 +61,12 @@ def test_train_library_quick(tmp_path, quick_workspace):
     run_script("train_library.py", "--quick", f"--out={library_dir}",
                f"--out_dir={tmp_path / 'results'}")
     metrics = json.loads((tmp_path / "results" / "metrics.json").read_text())
-    for key in ("seconds_total", "seconds_sdf", "seconds_warps", "seconds_per_warp", "warps"):
-        assert key in metrics
     assert metrics["num_shapes"] == 3 and len(metrics["warps"]) == 2
+    assert 0 < metrics["seconds_sdf"] and 0 < metrics["seconds_warps"]
+    assert metrics["seconds_total"] >= metrics["seconds_sdf"] + metrics["seconds_warps"] - 1e-6
+    assert metrics["seconds_per_warp"] == pytest.approx(metrics["seconds_warps"] / 2)
+    for warp in metrics["warps"].values():
+        assert warp and all(np.isfinite(v) and v >= 0 for v in warp.values())
     manifest = json.loads((library_dir / "manifest.json").read_text())
     assert manifest["category"] == "mug" and len(manifest["shapes"]) == 3
     assert (tmp_path / "results" / "library.png").stat().st_size > 10000

@@ -1,5 +1,10 @@
 """Function-aware generation: alignment, action correction, compositing, sampling, zarr."""
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,7 +17,14 @@ from shapegen_jax.generation import (EpisodeWriter, ObjectRenderer, align_rigid,
                                      gripper_offsets, interpolate_alignments,
                                      keyframe_alignments, object_poses, pose_rows,
                                      rows_to_poses)
+from shapegen_jax.demo import load_demo
+from shapegen_jax.generation.config import GenerationConfig
+from shapegen_jax.generation.observation import SourceFrames, composite_chunks
+from shapegen_jax.generation.planning import plan_episode
+from shapegen_jax.generation.substitution import Substitution, attach_anchor, mapped_point_sets
 from shapegen_jax.geometry import se3
+from shapegen_jax.runs.make_demo import make_demos
+from shapegen_jax.runs.workspace import Workspace
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
 W, H = 160, 120
@@ -303,8 +315,6 @@ def test_pose_rows_roundtrip():
 
 # ---------------------------------------------------------------- hand-made source demo
 
-from shapegen_jax.generation.pipeline import (GenerateConfig, SourceFrames, Substitution,  # noqa: E402
-                                              composite_chunks, plan_episode)
 
 
 def look_at(eye, target):
@@ -379,8 +389,6 @@ def make_hand_demo(path, length=6):
 
 @pytest.fixture(scope="module")
 def hand_demo(tmp_path_factory):
-    from shapegen_jax.demo import load_demo
-
     path = tmp_path_factory.mktemp("demo") / "hand_demo"
     shape = make_hand_demo(path)
     return load_demo(path), shape
@@ -411,7 +419,7 @@ def composite_all(demo, sub, plan, config):
 @pytest.mark.parametrize("shift", [np.zeros(3), np.array([0.01, -0.02, 0.005])])
 def test_self_substitution_reproduces_source_within_2mm(hand_demo, shift):
     demo, _ = hand_demo
-    config = GenerateConfig(chunk_frames=4)
+    config = GenerationConfig(chunk_frames=4)
     sub = identity_substitution(demo, shift=shift)
     plan = plan_episode(demo, sub)
     # Actions: unchanged (the gripper offset is zero).
@@ -436,7 +444,7 @@ def test_self_substitution_reproduces_source_within_2mm(hand_demo, shift):
 
 def test_gripper_correction_moves_the_arm_pixels(hand_demo):
     demo, _ = hand_demo
-    config = GenerateConfig(chunk_frames=4)
+    config = GenerationConfig(chunk_frames=4)
     sub = identity_substitution(demo, factor=1.25)  # bigger mug: the rim point moves out
     plan = plan_episode(demo, sub)
     assert np.linalg.norm(plan.offsets, axis=1).min() > 0.003
@@ -472,11 +480,6 @@ def test_nofwa_keeps_identity_alignments(hand_demo):
 def test_generate_quick_end_to_end(tmp_path, quick_workspace):
     """experiments/generate.py --quick with no other flags: builds a tiny library and the
     built-in demo itself, writes a DP3-readable zarr, metrics and a figure."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
     script = Path(__file__).resolve().parents[1] / "experiments" / "generate.py"
     out, out_dir = tmp_path / "q.zarr", tmp_path / "results"
     result = subprocess.run([sys.executable, str(script), "--quick", "--out", str(out),
@@ -502,17 +505,13 @@ def test_generate_quick_end_to_end(tmp_path, quick_workspace):
 
 @pytest.fixture(scope="module")
 def pour_demo(tmp_path_factory):
-    from shapegen_jax.demo import load_demo
-    from shapegen_jax.demo.synthetic import make_demos
-
     root = tmp_path_factory.mktemp("pour")
-    return load_demo(make_demos("pour_water", out=str(root), quick=True, progress=False)[0])
+    return load_demo(make_demos("pour_water", Workspace(str(root), quick=True),
+                                progress=False)[0])
 
 
 def exact_substitution(demo, name, factor, anchored_by=None):
     """demo object `name` itself scaled by factor, its keypoints mapped exactly."""
-    from shapegen_jax.generation.pipeline import mapped_point_sets
-
     mesh = demo.objects[name].mesh.copy()
     mesh.apply_scale(factor)
     sets = [s * factor for s in mapped_point_sets(demo, name, anchored_by)]
@@ -529,8 +528,6 @@ def test_substituted_anchor_moves_the_spout_with_the_rim(pour_demo):
     """A 1.3x static mug stands where the source one stood (bottom centre aligned) and
     its rim is higher: T^ carries the spout so that its offset from the substituted rim
     is the source's offset from the source rim."""
-    from shapegen_jax.generation.pipeline import attach_anchor
-
     demo = pour_demo
     kettle = exact_substitution(demo, "kettle", 1.0)
     mug = exact_substitution(demo, "static_mug", 1.3, anchored_by="kettle")

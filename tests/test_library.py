@@ -11,7 +11,8 @@ from shapegen_jax.errors import CheckpointError, ConfigError, MeshLoadError
 from shapegen_jax.library import LibraryConfig, ShapeLibrary
 from shapegen_jax.models.sdf import SDFModelConfig
 from shapegen_jax.models.warp import WarpModelConfig
-from shapegen_jax.shapes.sdf_samples import SDFSampleConfig, signed_distance
+from shapegen_jax.shapes.samplers import SDFSampleConfig
+from shapegen_jax.shapes.signed_distance import signed_distance
 from shapegen_jax.shapes.sources import as_record, resolve_shapes
 from shapegen_jax.training.fit_sdf import SDFFitConfig
 from shapegen_jax.training.fit_warp import WarpFitConfig
@@ -116,7 +117,9 @@ def test_save_load_round_trip_gives_identical_map_points(library, plugged, tmp_p
 def test_plug_cache_reuses_the_warp_and_misses_on_another_shape(library, plugged,
                                                                  plug_cache):
     again = library.plug(ellipsoid(PLUGGED_BLOB), progress=False, cache_dir=plug_cache)
-    assert not plugged.cached and again.cached and len(list(plug_cache.iterdir())) == 1
+    assert not plugged.cached and again.cached
+    assert [p.name for p in (plug_cache / "plugs").iterdir()] == [
+        library._plug_key(plugged.record)]
     points = plugged.record.mesh.vertices[:40]
     np.testing.assert_array_equal(again.map_points(points, [1, 2]),
                                   plugged.map_points(points, [1, 2]))

@@ -5,11 +5,12 @@ closing on nothing or only at their tips, and an object pushed into the table.""
 import numpy as np
 import pytest
 
-from shapegen_jax.demo.synthetic import expert as E
-from shapegen_jax.demo.synthetic import world as W
-from shapegen_jax.demo.synthetic.make import DEFAULT_SEEDS
-from shapegen_jax.evaluation import predicates as P
-from shapegen_jax.evaluation.replay import ReplayObject, shape_of
+from shapegen_jax.geometry import transforms as T
+from shapegen_jax.world import expert as E
+from shapegen_jax.world import scene as W
+from shapegen_jax.world.recording import DEFAULT_SEEDS
+from shapegen_jax.world import predicates as P
+from shapegen_jax.world.replay import ReplayObject, shape_of
 
 
 @pytest.fixture(scope="module")
@@ -81,12 +82,12 @@ def test_kettle_on_the_block_is_stable_and_half_off_tilted_or_floating_is_not(ke
     assert check.ok and abs(check.details["base_gap_mm"]) < 0.5
     assert P.check_collision(P.clearances(kettle, on[None], W.Layout(block=block))).ok
     # Half off: the centre of mass 3 cm beyond the block's +x edge (block frame).
-    edge = W.rot_z(block.yaw)[:, 0] * (0.5 * block.size[0] + 0.03)
+    edge = T.rot_z(block.yaw)[:, 0] * (0.5 * block.size[0] + 0.03)
     half_off = P.check_stable(kettle, _shifted(on, edge), block, 5)
     assert half_off.reason == "unstable" and not half_off.details["com_inside_top"]
     # Tilted 15° about its y axis, resting on the block on its lowest point.
-    tilted = on @ W.pose(W.rot_y(np.radians(15.0)), np.zeros(3))
-    lowest = W.apply(tilted, kettle.samples)[:, 2].min()
+    tilted = on @ T.pose(T.rot_y(np.radians(15.0)), np.zeros(3))
+    lowest = T.apply(tilted, kettle.samples)[:, 2].min()
     tilted = _shifted(tilted, [0.0, 0.0, block.top_height - lowest])
     check = P.check_stable(kettle, tilted, block, 5)
     assert check.reason == "unstable" and check.details["tilt_deg"] == pytest.approx(15.0)
@@ -144,7 +145,7 @@ def test_rim_grasp_holds_and_fingers_on_nothing_or_at_the_tip_do_not(mug):
     assert not nothing.between and P.check_grasp(nothing, 7).reason == "not_grasped"
     assert P.check_grasp(None, 7).reason == "not_grasped"
     # Raised until only the fingertips' last millimetre overlaps the rim: it slips out.
-    tip = ee @ W.pose(np.eye(3), [0.0, 0.0, -(E.RIM_GRASP_DEPTH + W.FINGER_TIP_REACH - 1e-3)])
+    tip = ee @ T.pose(np.eye(3), [0.0, 0.0, -(E.RIM_GRASP_DEPTH + W.FINGER_TIP_REACH - 1e-3)])
     marginal = P.grasp_contact(mug, start, tip, open_width)
     assert marginal.between and marginal.min_patch < P.MIN_PATCH
     assert P.check_grasp(marginal, 7).reason == "dropped"

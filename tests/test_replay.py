@@ -5,11 +5,13 @@ and a demo folder replays from its world.json."""
 import numpy as np
 import pytest
 
-from shapegen_jax.demo.synthetic import expert as E
-from shapegen_jax.demo.synthetic import make
-from shapegen_jax.demo.synthetic import world as W
-from shapegen_jax.evaluation import predicates as P
-from shapegen_jax.evaluation.replay import (ReplayObject, replay, replay_demo, replay_episode,
+from shapegen_jax.world import expert as E
+from shapegen_jax.runs.make_demo import make_demos
+from shapegen_jax.runs.workspace import Workspace
+from shapegen_jax.world import recording as make
+from shapegen_jax.world import scene as W
+from shapegen_jax.world import predicates as P
+from shapegen_jax.world.replay import (ReplayObject, replay, replay_demo, replay_episode,
                                             shape_of)
 
 TIME_SCALE = 0.3
@@ -118,7 +120,7 @@ def test_pour_needs_the_static_mug(episodes):
 
 
 def test_replay_demo_folder(tmp_path):
-    path = make.make_demos("hang_mug", out=str(tmp_path), quick=True, progress=False)[0]
+    path = make_demos("hang_mug", Workspace(str(tmp_path), quick=True), progress=False)[0]
     result = replay_demo(path)
     assert result.success, result.details["failures"]
     assert result.attach is not None and result.detach is not None

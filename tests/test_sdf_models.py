@@ -1,5 +1,11 @@
 """Neural SDF modules and the vmapped SDF fit."""
 
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -80,10 +86,14 @@ def _tiny_fit_config(**kwargs):
     return SDFFitConfig(**base)
 
 
-def test_vmapped_fit_equals_sequential_fits():
+def _two_spheres():
+    """Samples of two spheres (4000 and 3000 rows, padded), their keys [2, 2]."""
     sets = [sphere_samples(4000, 0.3, 0), sphere_samples(3000, 0.2, 1)]
-    data = stack_samples([s[0] for s in sets], [s[1] for s in sets])
-    keys = shape_keys(3, 2)
+    return sets, stack_samples([s[0] for s in sets], [s[1] for s in sets]), shape_keys(3, 2)
+
+
+def test_vmapped_fit_equals_sequential_fits():
+    sets, data, keys = _two_spheres()
     config = _tiny_fit_config()
     both = fit_sdfs(data, keys, config, progress=False)
     for k in range(2):
@@ -93,6 +103,35 @@ def test_vmapped_fit_equals_sequential_fits():
         for a, b in zip(jax.tree_util.tree_leaves(both.params),
                         jax.tree_util.tree_leaves(alone.params)):
             np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[0]), rtol=2e-3, atol=2e-5)
+
+
+_SHARDED_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    sys.path.insert(0, sys.argv[1])
+    import test_sdf_models as t
+    assert len(jax.devices()) == 4, jax.devices()
+    _, data, keys = t._two_spheres()
+    result = t.fit_sdfs(data, keys, t._tiny_fit_config(), progress=False)  # K = 2 -> 4 devices
+    leaves = jax.tree_util.tree_leaves(result.params)
+    np.savez(sys.argv[2], losses=result.losses, *[np.asarray(a) for a in leaves])
+""")
+
+
+def test_sharded_fit_equals_single_device(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")
+    out = tmp_path / "sharded.npz"
+    done = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(Path(__file__).parent),
+                           str(out)], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sharded = np.load(out)
+    _, data, keys = _two_spheres()
+    single = fit_sdfs(data, keys, _tiny_fit_config(), progress=False)  # this process: 1 device
+    np.testing.assert_allclose(sharded["losses"], single.losses, rtol=1e-5, atol=1e-7)
+    for i, leaf in enumerate(jax.tree_util.tree_leaves(single.params)):
+        assert sharded[f"arr_{i}"].shape[0] == 2  # the padding shapes were dropped
+        np.testing.assert_allclose(sharded[f"arr_{i}"], np.asarray(leaf), rtol=1e-5, atol=1e-6)
 
 
 def test_fit_resumes_after_interruption(tmp_path, monkeypatch):

@@ -1,5 +1,5 @@
 """Signed distance on watertight and real non-watertight meshes, the grid and surface
-samplers, and the disk cache.
+samplers, the disk cache of samples and the content-hash cache it is built on.
 
 Sign checks on the shared meshes use points whose answer follows from the geometry
 alone, found with rays cast by the test itself (an independent open3d scene):
@@ -15,6 +15,7 @@ Rays run slightly off the exact symmetry axis: a ray through a shared vertex of 
 triangle fan can miss it.
 """
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -24,11 +25,14 @@ import pytest
 import trimesh
 
 from shapegen_jax.errors import ConfigError, ShapeGenError
-from shapegen_jax.shapes import sdf_samples
+from shapegen_jax.shapes import sample_cache, samplers
+from shapegen_jax.shapes import signed_distance as signed_distance_module
 from shapegen_jax.shapes.mesh_io import load_shape, normalize_to_unit_cube
-from shapegen_jax.shapes.sdf_samples import (MeshSDF, SDFSamples, cache_key, cached_samples,
-                                             grid_samples, sample_surface, signed_distance,
-                                             surface_samples)
+from shapegen_jax.shapes.sample_cache import cache_key, cached_samples, training_samples
+from shapegen_jax.shapes.samplers import (SDFSampleConfig, SDFSamples, grid_points, grid_samples,
+                                          sample_surface, surface_samples)
+from shapegen_jax.shapes.signed_distance import MeshSDF, signed_distance
+from shapegen_jax.utils import cache as content_cache
 
 SHARED_MESHES = Path(__file__).resolve().parents[1] / "../shared/meshes"
 needs_shared = pytest.mark.skipif(not SHARED_MESHES.is_dir(),
@@ -313,7 +317,7 @@ def test_grid_samples_shape_clip_and_bounds():
     assert np.all(np.abs(samples.sdf) <= 0.1)
     assert np.all(samples.points >= -0.05 - 1e-6) and np.all(samples.points <= 1.05 + 1e-6)
     # Exactly the grid points within the band, none lost to the coarse culling.
-    grid = sdf_samples.grid_points(24)
+    grid = grid_points(24)
     exact = box_sdf(grid.astype(np.float64))
     expected = np.abs(exact) <= 0.1
     assert abs(len(samples) - int(expected.sum())) <= 2  # float32 ties at the band edge
@@ -323,7 +327,8 @@ def test_grid_samples_shape_clip_and_bounds():
 
 
 def test_grid_samples_in_chunks(monkeypatch):
-    monkeypatch.setattr(sdf_samples, "CHUNK_SIZE", 1000)
+    monkeypatch.setattr(samplers, "CHUNK_SIZE", 1000)
+    monkeypatch.setattr(signed_distance_module, "CHUNK_SIZE", 1000)
     small = grid_samples(box_mesh(), res=16)
     monkeypatch.undo()
     np.testing.assert_array_equal(small.points, grid_samples(box_mesh(), res=16).points)
@@ -375,13 +380,13 @@ def test_samples_save_load(tmp_path):
 def test_cache_hits_and_keys(tmp_path, monkeypatch):
     box = box_mesh()
     calls = []
-    real = sdf_samples.grid_samples
+    real = sample_cache.SAMPLERS["grid"]
 
     def counting(*args, **kwargs):
         calls.append(kwargs)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(sdf_samples, "grid_samples", counting)
+    monkeypatch.setitem(sample_cache.SAMPLERS, "grid", counting)
     first = cached_samples(box, kind="grid", cache_dir=tmp_path, res=16)
     second = cached_samples(box, kind="grid", cache_dir=tmp_path, res=16)
     assert len(calls) == 1
@@ -395,7 +400,10 @@ def test_cache_hits_and_keys(tmp_path, monkeypatch):
     assert cache_key(box, "grid", res=16) != cache_key(moved, "grid", res=16)
     cached_samples(box, kind="grid", cache_dir=tmp_path, res=17)
     assert len(calls) == 2
-    assert len(list(tmp_path.glob("grid_*.npz"))) == 2
+    entries = tmp_path / sample_cache.NAMESPACE
+    assert len(list(entries.glob("*.npz"))) == 2
+    assert SDFSamples.load_metadata(entries / f"{cache_key(box, 'grid', res=16)}.npz")[
+        "version"] == sample_cache.SDF_SAMPLES_VERSION
     with pytest.raises(ConfigError):
         cached_samples(box, kind="grid", cache_dir=tmp_path, resolution=16)
     with pytest.raises(ConfigError):
@@ -403,11 +411,11 @@ def test_cache_hits_and_keys(tmp_path, monkeypatch):
 
 
 def test_cache_recomputes_corrupt_file_and_env_dir(tmp_path, monkeypatch):
-    monkeypatch.setenv(sdf_samples.CACHE_ENV_VAR, str(tmp_path))
-    assert sdf_samples.default_cache_dir() == tmp_path / "sdf_samples"
+    monkeypatch.setenv(content_cache.CACHE_ENV_VAR, str(tmp_path))
+    assert content_cache.default_root() == tmp_path
     box = box_mesh()
     samples = cached_samples(box, kind="surface", n=300)
-    (path,) = (tmp_path / "sdf_samples").glob("surface_*.npz")
+    (path,) = (tmp_path / "sdf_samples").glob("*.npz")
     path.write_bytes(b"truncated")
     again = cached_samples(box, kind="surface", n=300)
     np.testing.assert_array_equal(samples.points, again.points)
@@ -418,19 +426,59 @@ def test_cache_recomputes_corrupt_file_and_env_dir(tmp_path, monkeypatch):
 
 
 def test_training_samples_grid_plus_surface_and_held_out(tmp_path):
-    config = sdf_samples.SDFSampleConfig(grid_resolution=12, num_surface=800,
-                                         num_held_out=300, cache_dir=str(tmp_path))
+    config = SDFSampleConfig(grid_resolution=12, num_surface=800, num_held_out=300)
     box = box_mesh()
-    train = sdf_samples.training_samples(box, config)
+    train = training_samples(box, config, cache_dir=tmp_path)
     grid = grid_samples(box, res=12)
     assert len(train) == len(grid) + 800
     np.testing.assert_array_equal(train.points[:len(grid)], grid.points)
-    held = sdf_samples.training_samples(box, config, held_out=True)
+    held = training_samples(box, config, held_out=True, cache_dir=tmp_path)
     assert len(held) == 300 and np.all(np.abs(held.sdf) < 0.2)
     assert not np.isin(held.points[:, 0], train.points[:, 0]).any()
-    assert len(list(tmp_path.glob("*.npz"))) == 3
-    uncached = sdf_samples.training_samples(
-        box, sdf_samples.SDFSampleConfig(grid_resolution=12, num_surface=800, use_cache=False))
+    assert len(list((tmp_path / "sdf_samples").glob("*.npz"))) == 3
+    # config.cache_dir is the fallback root when no cache_dir is given.
+    again = training_samples(box, dataclasses.replace(config, cache_dir=str(tmp_path)))
+    np.testing.assert_array_equal(again.points, train.points)
+    assert len(list((tmp_path / "sdf_samples").glob("*.npz"))) == 3
+    uncached = training_samples(
+        box, SDFSampleConfig(grid_resolution=12, num_surface=800, use_cache=False))
     np.testing.assert_array_equal(uncached.points, train.points)
     with pytest.raises(ConfigError):
-        sdf_samples.SDFSampleConfig(sign_method="guess")
+        SDFSampleConfig(sign_method="guess")
+
+
+def test_content_cache_hit_key_and_failed_build(tmp_path):
+    cache = content_cache.ContentCache(tmp_path, "things")
+    builds = []
+
+    def build(path):
+        builds.append(path)
+        np.save(path, np.arange(5))
+
+    key = content_cache.content_key("thing", np.arange(3), {"res": 16})
+    first, hit = cache.file(key, ".npy", build)
+    assert not hit and first == tmp_path / "things" / f"{key}.npy"
+    second, hit = cache.file(key, ".npy", build)
+    assert hit and second == first and len(builds) == 1
+    np.testing.assert_array_equal(np.load(second), np.arange(5))
+    assert cache.json("doc", lambda: {"a": 1}) == cache.json("doc", lambda: {"a": 2})
+    # A changed part is a different key, and so is an array of another dtype.
+    assert content_cache.content_key("thing", np.arange(3), {"res": 17}) != key
+    assert content_cache.content_key("thing", np.arange(3.0), {"res": 16}) != key
+
+    def broken(folder):
+        (folder / "half.npz").write_bytes(b"partial")
+        raise RuntimeError("interrupted")
+
+    def broken_file(path):
+        path.write_bytes(b"partial")
+        raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError, match="interrupted"):
+        cache.folder("broken", broken)
+    with pytest.raises(RuntimeError, match="interrupted"):
+        cache.file("broken", ".npz", broken_file)
+    assert sorted(p.name for p in (tmp_path / "things").iterdir()) == [f"{key}.npy",
+                                                                       "doc.json"]
+    folder, hit = cache.folder("broken", lambda f: (f / "x.txt").write_text("ok"))
+    assert not hit and (folder / "x.txt").read_text() == "ok"

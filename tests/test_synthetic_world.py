@@ -5,10 +5,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from shapegen_jax.demo.synthetic import expert as E
-from shapegen_jax.demo.synthetic import world as W
-from shapegen_jax.demo.synthetic.make import QUICK, MakeDemoConfig, load_world, run_make_demo
-from shapegen_jax.demo.synthetic.render import World
+from shapegen_jax.geometry import transforms as T
+from shapegen_jax.world import expert as E
+from shapegen_jax.world import scene as W
+from shapegen_jax.demo.format import load_demo
+from shapegen_jax.runs.make_demo import QUICK, MakeDemoConfig, run
+from shapegen_jax.world.recording import load_world
+from shapegen_jax.world.render import World
 from shapegen_jax.shapes import procedural
 
 
@@ -35,7 +38,7 @@ def test_camera_projects_base_points_to_expected_pixels():
     np.testing.assert_allclose(uv[0], [k[0, 2], k[1, 2]], atol=1e-9)
     assert z[0] == pytest.approx(np.linalg.norm([0.5, 0.0, 0.43]))
     # A point 0.1 m right and 0.05 m down of the axis at 0.5 m depth.
-    p_b = W.apply(camera.T_c2b, np.array([[0.1, 0.05, 0.5]]))
+    p_b = T.apply(camera.T_c2b, np.array([[0.1, 0.05, 0.5]]))
     uv, z = camera.project(p_b)
     np.testing.assert_allclose(uv[0], [k[0, 0] * 0.2 + k[0, 2], k[1, 1] * 0.1 + k[1, 2]],
                                atol=1e-9)
@@ -51,10 +54,10 @@ def test_depth_of_a_box_at_known_distance():
     camera = W.make_camera(106, 60)
     world = World(camera, W.Layout())
     box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
-    pose_c = W.pose(np.eye(3), [0.0, 0.0, 0.5])           # box centre 0.5 m ahead
+    pose_c = T.pose(np.eye(3), [0.0, 0.0, 0.5])           # box centre 0.5 m ahead
     frame = world.render({"box": (box, pose_c)}, props=False, frame="camera")
     k = camera.intrinsics
-    uv, _ = camera.project(W.apply(camera.T_c2b, np.array([[0.0, 0.0, 0.45]])))
+    uv, _ = camera.project(T.apply(camera.T_c2b, np.array([[0.0, 0.0, 0.45]])))
     u, v = np.round(uv[0]).astype(int)
     assert frame.depth[v, u] == pytest.approx(0.45, abs=1e-5)
     # The front face spans ±0.05 m at 0.45 m: its pixels, and only those, read 0.45.
@@ -80,7 +83,7 @@ def test_masks_cover_the_object_and_match_a_full_image_cast(mug):
     assert not (mask & (alone.depth == 0)).any()
     np.testing.assert_allclose(frame.depth[mask], alone.depth[mask], atol=1e-6)
     # The mug's centre projects into its mask's bounding box.
-    centre = W.apply(episode.object_poses["mug"][t], mug.mesh.bounds.mean(0)[None])
+    centre = T.apply(episode.object_poses["mug"][t], mug.mesh.bounds.mean(0)[None])
     uv, _ = camera.project(centre)
     u, v = uv[0]
     rows, cols = np.nonzero(mask)
@@ -101,7 +104,7 @@ def _finger_samples(ee_in_obj: np.ndarray, width: float) -> np.ndarray:
     """Points filling both finger boxes, in the frame ee_in_obj maps into. [N, 3]."""
     grid = np.stack(np.meshgrid(*[np.linspace(-0.5, 0.5, 7)] * 3, indexing="ij"), -1)
     grid = grid.reshape(-1, 3)
-    return np.concatenate([W.apply(b.pose, grid * b.size)
+    return np.concatenate([T.apply(b.pose, grid * b.size)
                            for b in W.finger_boxes(ee_in_obj, width)])
 
 
@@ -113,7 +116,7 @@ def test_rim_grasp_puts_the_wall_between_the_fingertips(mug):
     for side in (1.0, -1.0):
         assert mug.sdf((tcp + side * (0.5 * closed + 1e-3) * y)[None])[0] > 0.0
     # The rim top lies between the pads, and the fingertips reach past it.
-    rim_ee = W.apply(W.rigid_inverse(grasp), mug.keypoints["rim_grasp"][None])[0]
+    rim_ee = T.apply(T.invert(grasp), mug.keypoints["rim_grasp"][None])[0]
     assert abs(rim_ee[1]) < 0.5 * closed and rim_ee[2] < W.FINGER_TIP_REACH
     # Open fingers do not touch the mug; closed ones touch it but do not sink in > 0.5 mm.
     assert mug.sdf(_finger_samples(grasp, open_width)).min() > 0.0
@@ -127,7 +130,7 @@ def test_kettle_handle_grasp(seed, kettle):
     assert 0.0 < closed < open_width
     assert shape.sdf(_finger_samples(grasp, open_width)).min() > 0.0
     assert -5e-4 < shape.sdf(_finger_samples(grasp, closed)).min() < 5e-4
-    grip = W.apply(W.rigid_inverse(grasp), shape.keypoints["handle_grasp"][None])[0]
+    grip = T.apply(T.invert(grasp), shape.keypoints["handle_grasp"][None])[0]
     assert abs(grip[1]) <= 0.5 * closed + 1e-3
 
 
@@ -145,8 +148,8 @@ def test_peg_threads_the_handle_after_the_hang(task, mug):
     episode = E.run_expert(task, mug, np.random.default_rng(3), time_scale=0.3)
     rack = episode.layout.rack
     final = episode.object_poses["mug"][-1]
-    to_mug = W.rigid_inverse(final)
-    root, tip = W.apply(to_mug, np.stack([rack.peg_root, rack.peg_tip]))
+    to_mug = T.invert(final)
+    root, tip = T.apply(to_mug, np.stack([rack.peg_root, rack.peg_tip]))
     # The peg crosses the handle plane y = 0 inside the handle loop.
     s = root[1] / (root[1] - tip[1])
     assert 0.0 < s < 1.0
@@ -175,7 +178,7 @@ def test_expert_trajectories_are_smooth_and_collision_free(task, mug, kettle, st
     # Rigid attachment: the object keeps the grasp relative to the EE while held.
     ev = episode.events
     held = episode.object_poses[episode.gripped][ev["attach"]:ev["detach"]]
-    rel = W.rigid_inverse(held) @ episode.actions[ev["attach"]:ev["detach"]]
+    rel = T.invert(held) @ episode.actions[ev["attach"]:ev["detach"]]
     np.testing.assert_allclose(rel, np.broadcast_to(episode.grasp, rel.shape), atol=1e-9)
     # Smooth: no EE jump above 3 cm per frame (10 fps).
     steps = np.linalg.norm(np.diff(episode.actions[:, :3, 3], axis=0), axis=1)
@@ -183,22 +186,22 @@ def test_expert_trajectories_are_smooth_and_collision_free(task, mug, kettle, st
     verts = shape.mesh.vertices[::10]
     worst = np.inf
     for t in range(0, episode.num_frames, 3):
-        points = W.apply(episode.object_poses[episode.gripped][t], verts)
+        points = T.apply(episode.object_poses[episode.gripped][t], verts)
         worst = min(worst, min(d.min() for d in episode.layout.signed_distance(points).values()))
         if task == "pour_water":
-            local = W.apply(W.rigid_inverse(episode.object_poses[E.STATIC_MUG][t]), points)
+            local = T.apply(T.invert(episode.object_poses[E.STATIC_MUG][t]), points)
             worst = min(worst, static_mug.sdf(local).min())
     assert worst > -2e-3
     if task == "serve_kettle":
         final = episode.object_poses["kettle"][-1]
         block = episode.layout.block
         assert final[2, 3] == pytest.approx(block.top_height)
-        assert block.top_contains(W.apply(final, np.zeros((1, 3)))[:, :2], margin=0.02).all()
+        assert block.top_contains(T.apply(final, np.zeros((1, 3)))[:, :2], margin=0.02).all()
         assert final[2, 2] > np.cos(np.radians(1.0))                  # upright
     if task == "pour_water":
         deepest = episode.object_poses["kettle"][ev["tilt_deepest"]]
-        orifice = W.apply(deepest, kettle.metadata["spout_orifice_center"][None])[0]
-        rim = W.apply(episode.object_poses[E.STATIC_MUG][0],
+        orifice = T.apply(deepest, kettle.metadata["spout_orifice_center"][None])[0]
+        rim = T.apply(episode.object_poses[E.STATIC_MUG][0],
                       static_mug.metadata["rim_center"][None])[0]
         assert np.linalg.norm(orifice[:2] - rim[:2]) < 1e-6
         assert orifice[2] > rim[2]
@@ -207,13 +210,11 @@ def test_expert_trajectories_are_smooth_and_collision_free(task, mug, kettle, st
 
 
 def test_quick_demos_load(quick_workspace):
-    from shapegen_jax.demo.format import load_demo
-
     # In the shared workspace's demos/quick, where the quick table runs look for them.
     for task in ("hang_mug", "pour_water"):
         config = MakeDemoConfig(task=task, out_dir=str(quick_workspace / "demos" / "quick"),
                                 **QUICK)
-        metrics = run_make_demo(config, progress=False)
+        metrics = run(config, progress=False)
         demo = load_demo(metrics["demos"][0], library_categories=["mug", "kettle"])
         assert demo.num_frames == metrics["frames"][0] > 10
         assert (demo.camera.width, demo.camera.height) == (QUICK["width"], QUICK["height"])

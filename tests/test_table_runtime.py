@@ -8,10 +8,11 @@ from pathlib import Path
 import pytest
 
 from shapegen_jax.errors import ConfigError, MissingInputError
-from shapegen_jax.evaluation import runtime
-from shapegen_jax.evaluation.runtime import (PAPER_A6000, StageTimes, TableRuntimeConfig,
-                                             breakeven_n_shape, breakeven_summary, cost_table,
-                                             crossing_n_shape, shapegen_cost, teleop_cost)
+from shapegen_jax.evaluation.cost_model import (PAPER_A6000, StageTimes, breakeven_n_shape,
+                                                breakeven_summary, cost_table, crossing_n_shape,
+                                                runtime_table, shapegen_cost, teleop_cost)
+from shapegen_jax.runs import table_runtime
+from shapegen_jax.runs.table_runtime import TableRuntimeConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,14 +80,14 @@ def test_reuse_committed_metrics(tmp_path):
     config = TableRuntimeConfig(reuse=("library", "generate"), library_metrics=str(library),
                                 generate_metrics=str(generate), plot=False,
                                 out_dir=str(tmp_path / "out"))
-    metrics = runtime.run_table_runtime(config, progress=False)
+    metrics = table_runtime.run(config, progress=False)
     assert metrics["t_sdf_s"] == pytest.approx(20.0) and metrics["t_wrp_s"] == 40.0
     assert metrics["t_plug_s"] == 80.0 and metrics["t_gen_s_per_demo"] == 9.0
     assert not metrics["measured"]
     assert metrics["sources"]["t_sdf_s"] == f"reused {library}"
-    assert "reused, not measured" in runtime.runtime_table(metrics)
+    assert "reused, not measured" in runtime_table(metrics)
     with pytest.raises(MissingInputError):
-        runtime.run_table_runtime(TableRuntimeConfig(
+        table_runtime.run(TableRuntimeConfig(
             reuse=("library", "generate"), library_metrics=str(library),
             generate_metrics=str(tmp_path / "nope.json"), out_dir=str(tmp_path / "o2")),
             progress=False)

@@ -12,8 +12,10 @@ import pytest
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation import episodes as ep
-from shapegen_jax.evaluation.heldout import infeasible
-from shapegen_jax.evaluation.tables import _table
+from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
+from shapegen_jax.evaluation.tables import text_table
+from shapegen_jax.world import expert as E
+from shapegen_jax.world import scene as W
 from shapegen_jax.shapes.procedural import make_shape
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,7 +25,9 @@ QUICK_TASKS = ["hang_mug", "pour_water"]
 def test_infeasible_names_the_handle_hole_and_the_top_handle():
     mug = make_shape("mug", 1000)
     radius = float(mug.metadata["handle_hole_radius"])
-    assert infeasible("hang_mug", mug, [1.0]) is None or radius < 0.008
+    need = W.Rack(position=np.zeros(2)).peg_radius + E.HANG_CLEARANCE + PEG_ROOM
+    for factor in (0.5, 0.8, 1.0, 1.2, 2.0):  # feasible exactly when the scaled hole fits
+        assert (infeasible("hang_mug", mug, [factor]) is None) == (radius * factor >= need)
     tiny = infeasible("hang_mug", mug, [0.3, 1.0])
     assert tiny is not None and "handle hole" in tiny and "x0.30" in tiny
     assert infeasible("serve_kettle", mug, [0.3]) is None  # only hanging needs the hole
@@ -42,7 +46,7 @@ def test_eval_config_key_follows_every_field():
 def test_table_totals_rows_over_columns():
     rows = {"a": {"t1": {"success": 1, "total": 2}, "t2": {"success": 3, "total": 3}},
             "b": {"t1": {"success": 0, "total": 2}, "t2": {"success": 1, "total": 3}}}
-    lines = _table(rows, ["t1", "t2"]).splitlines()
+    lines = text_table(rows, ["t1", "t2"]).splitlines()
     assert lines[0].split("|")[-1].strip() == "total"
     assert [line.split("|")[-1].strip() for line in lines[2:]] == ["4/5", "1/5"]
 

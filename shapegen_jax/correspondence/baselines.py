@@ -39,7 +39,8 @@ from scipy.spatial import cKDTree
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.library.composite import RefineConfig, make_refiner
 from shapegen_jax.models.sdf import SDFModelConfig
-from shapegen_jax.shapes.sdf_samples import MeshSDF, sample_surface
+from shapegen_jax.shapes.samplers import sample_surface
+from shapegen_jax.shapes.signed_distance import MeshSDF
 from shapegen_jax.shapes.sources import ShapeLike, ShapeRecord, as_record
 
 # (points_a [N, 3] metres, shape_a, shape_b) -> points_b [N, 3] metres.

@@ -20,8 +20,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import jax.numpy as jnp
 from scipy.spatial import cKDTree
+
+from shapegen_jax.generation.config import GenerationConfig
+from shapegen_jax.generation.observation import (ObjectRenderer, SourceFrames,
+                                                 composite_chunks, cropped_clouds)
 
 FOREGROUND_HEIGHT = 0.005  # m above the table top: what counts as foreground
 
@@ -36,28 +39,6 @@ def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
     return 500.0 * (float(d_ab.mean()) + float(d_ba.mean()))
 
 
-def cropped_clouds(depths: np.ndarray, demo, config) -> list[np.ndarray]:
-    """Back-projected, base-frame, workspace-cropped clouds of depth images [C, H, W]
-    (m, 0 or inf = no reading), the way generation crops its composites."""
-    from shapegen_jax.generation.observation import composite_frames
-    from shapegen_jax.generation.pipeline import workspace_box
-
-    camera = demo.camera
-    count = len(depths)
-    shape = (count, camera.height, camera.width)
-    box_min, box_max = workspace_box(config.workspace)
-    depths = np.where(np.isfinite(depths), depths, 0.0).astype(np.float32)
-    # Nothing removed, everything kept still, no object, no offset: a plain back-projection.
-    _, points, keep = composite_frames(
-        jnp.asarray(depths), jnp.asarray(demo.empty_depth, jnp.float32),
-        jnp.zeros(shape, bool), jnp.ones(shape, bool), jnp.full(shape, jnp.inf, jnp.float32),
-        jnp.zeros((count, 3), jnp.float32), jnp.asarray(camera.intrinsics, jnp.float32),
-        jnp.asarray(camera.T_c2b, jnp.float32), box_min, box_max,
-        config.foreground_threshold)
-    points, keep = np.asarray(points), np.asarray(keep)
-    return [p[k] for p, k in zip(points, keep)]
-
-
 def _foreground(points: np.ndarray) -> np.ndarray:
     return points[points[:, 2] > FOREGROUND_HEIGHT]
 
@@ -66,17 +47,13 @@ class FidelityMeter:
     """Fidelity of generated episodes, a few frames each. Keeps the decoded source
     frames of the current demo only (memory: one episode)."""
 
-    def __init__(self, setup, every: int = 25, config=None):
-        from shapegen_jax.generation.pipeline import GenerateConfig
-
+    def __init__(self, setup, every: int = 25, config: GenerationConfig = GenerationConfig()):
         self.setup = setup
         self.every = max(1, int(every))
-        self.config = config or GenerateConfig()
+        self.config = config
         self._demo_index = None
 
     def _decode(self, demo_index: int):
-        from shapegen_jax.generation.pipeline import SourceFrames
-
         if self._demo_index != demo_index:
             setup = self.setup
             demo = setup.demos[demo_index]
@@ -89,9 +66,6 @@ class FidelityMeter:
         """Measures frames 0, every, 2 every, ... of one generated episode. Returns
         per-frame Chamfer distances (mm): {shapegen, source, shapegen_foreground,
         source_foreground} -> list."""
-        from shapegen_jax.generation.observation import ObjectRenderer
-        from shapegen_jax.generation.pipeline import composite_chunks
-
         setup = self.setup
         demo = setup.demos[demo_index]
         world = setup.worlds[demo_index]

@@ -16,20 +16,20 @@ handle, as every source kettle has.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from shapegen_jax.demo.synthetic import expert as E
-from shapegen_jax.demo.synthetic import world as W
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.generation.pipeline import relative_scale_factor
+from shapegen_jax.generation.substitution import relative_scale_factor
+from shapegen_jax.library import ShapeLibrary
 from shapegen_jax.shapes import procedural
 from shapegen_jax.shapes.procedural import ProceduralShape
 from shapegen_jax.shapes.sources import matching_seeds
+from shapegen_jax.utils.cache import ContentCache, content_key
+from shapegen_jax.world import expert as E
+from shapegen_jax.world import scene as W
 
 TEST_FIRST_SEED = 12000
 WHERE = {"kettle": "handle_style=side"}
@@ -74,25 +74,23 @@ def held_out_shapes(tasks: Sequence[str], source: ProceduralShape, count: int,
 
 
 def evaluation_library(base_dir: str | Path, shapes: Sequence[ProceduralShape],
-                       cache_root: str | Path = "cache/eval_libraries",
-                       progress: bool = True):
+                       cache_root: str | Path | None = None, progress: bool = True):
     """The library at base_dir plus the test shapes (named test_<name>), built once and
-    cached under cache_root keyed by the base library's manifest and the test seeds.
-    Returns (ShapeLibrary, its directory, the test shapes' indices)."""
-    from shapegen_jax.library import ShapeLibrary
-
+    kept in the content cache (namespace eval_libraries) keyed by the base library's
+    manifest and the test shapes. Returns (ShapeLibrary, its directory, the test shapes'
+    indices)."""
     base_dir = Path(base_dir)
-    manifest = (base_dir / "manifest.json").read_text()
     names = [f"test_{s.name}" for s in shapes]
-    key = hashlib.sha1(json.dumps([manifest, names]).encode()).hexdigest()[:16]
     category = shapes[0].category
-    path = Path(cache_root) / f"{category}_{key}"
-    if (path / "manifest.json").is_file():
-        library = ShapeLibrary.load(path)
-    else:
+    key = f"{category}_" + content_key((base_dir / "manifest.json").read_text(), names)
+
+    def build(path: Path) -> None:
         library = ShapeLibrary.load(base_dir)
         if progress:
-            print(f"adding {len(shapes)} test {category}s to {base_dir} -> {path}")
+            print(f"adding {len(shapes)} test {category}s to {base_dir} -> {path.name}")
         library.add_shapes(list(shapes), names=names, progress=progress)
         library.save(path)
+
+    path, _ = ContentCache(cache_root, "eval_libraries").folder(key, build)
+    library = ShapeLibrary.load(path)
     return library, path, [library.index(n) for n in names]

@@ -78,3 +78,38 @@ def chamfer_and_normals(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,
     consistency = 0.5 * (np.abs(np.sum(na[fa] * nb[tri_ab], axis=1)).mean()
                          + np.abs(np.sum(nb[fb] * na[tri_ba], axis=1)).mean())
     return float(chamfer), float(consistency)
+
+
+def evaluate_reconstructions(model_config: SDFModelConfig, params, records, held_out,
+                             resolution: int = 160, num_points: int = 50000,
+                             seed: int = 0) -> dict:
+    """Per-shape metrics at real size (mm) and the reconstructed meshes (metres).
+
+    params: K stacked SDFs [K, ...] of records (ShapeRecords, unit-cube frames);
+    held_out: per record, SDFSamples never trained on (unit-cube units). Chamfer-L1 and
+    normal consistency of the marching-cubes surface at `resolution` against the record's
+    mesh over num_points surface points; SDF mean absolute error on the held-out points.
+    Returns {chamfer_l1_mm, normal_consistency, sdf_mae_mm, meshes}, one entry per shape.
+    """
+    unit_meshes = extract_meshes(model_config, params, resolution=resolution)
+    counts = min(len(h.points) for h in held_out)
+    held_points = np.stack([h.points[:counts] for h in held_out])
+    predicted = evaluate_sdf(model_config, params, held_points)
+    chamfers, consistencies, maes, meshes = [], [], [], []
+    for k, record in enumerate(records):
+        scale = record.normalization.scale  # unit-cube units per metre
+        maes.append(float(np.mean(np.abs(predicted[k] - held_out[k].sdf[:counts])) / scale * 1e3))
+        unit = unit_meshes[k]
+        if unit is None:
+            chamfers.append(float("inf"))
+            consistencies.append(0.0)
+            meshes.append(None)
+            continue
+        metric = trimesh.Trimesh(record.normalization.to_metric(unit.vertices), unit.faces,
+                                 process=False)
+        chamfer, consistency = chamfer_and_normals(metric, record.mesh, num_points, seed=seed)
+        chamfers.append(chamfer * 1e3)
+        consistencies.append(consistency)
+        meshes.append(metric)
+    return {"chamfer_l1_mm": chamfers, "normal_consistency": consistencies,
+            "sdf_mae_mm": maes, "meshes": meshes}

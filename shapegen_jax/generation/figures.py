@@ -6,14 +6,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import zarr
+from PIL import Image
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import zarr  # noqa: E402
-
-from shapegen_jax.visualization.figures import save_figure, set_equal_axes  # noqa: E402
+from shapegen_jax.generation import sampling
+from shapegen_jax.generation.config import GenerationConfig
+from shapegen_jax.generation.observation import cropped_clouds
+from shapegen_jax.visualization.figures import plt, save_figure, set_equal_axes
 
 MAX_ROWS = 4  # source + this many minus one generated episodes
 COLUMNS = 5
@@ -29,29 +29,17 @@ def _draw(ax, points: np.ndarray, lo: np.ndarray, hi: np.ndarray, title: str = "
         ax.set_title(title, fontsize=7)
 
 
-def source_clouds(demo, frames, config) -> np.ndarray:
+def source_clouds(demo, frames, config: GenerationConfig) -> np.ndarray:
     """The source episode's own observations (no substitution, same crop and sampling):
     [len(frames), N, 3]."""
-    from shapegen_jax.generation import sampling
-    from shapegen_jax.generation.observation import composite_frames
-    from shapegen_jax.generation.pipeline import workspace_box
-    import jax.numpy as jnp
-
-    box_min, box_max = workspace_box(config.workspace)
     depth = np.stack([demo.depth(t) for t in frames])
-    zeros = np.zeros(depth.shape, bool)
-    _, points, keep = composite_frames(
-        jnp.asarray(depth), jnp.asarray(demo.empty_depth), jnp.asarray(zeros), jnp.asarray(zeros),
-        jnp.full(depth.shape, jnp.inf), jnp.zeros((len(frames), 3)),
-        jnp.asarray(demo.camera.intrinsics, jnp.float32), jnp.asarray(demo.camera.T_c2b,
-                                                                       jnp.float32),
-        box_min, box_max, config.foreground_threshold)
-    points, keep = np.asarray(points), np.asarray(keep)
-    return np.stack([sampling.downsample(p[k], config.num_points, config.sampling,
-                                         config.oversample) for p, k in zip(points, keep)])
+    return np.stack([sampling.downsample(cloud, config.num_points, config.sampling,
+                                         config.oversample)
+                     for cloud in cropped_clouds(depth, demo, config)])
 
 
-def episode_figure(demo, zarr_path: Path, first_episode: int, out_dir: Path, config) -> str:
+def episode_figure(demo, zarr_path: Path, first_episode: int, out_dir: Path,
+                   config: GenerationConfig) -> str:
     """Writes generated.png and generated.gif to out_dir; returns the PNG's name."""
     root = zarr.open(str(zarr_path), mode="r")
     ends = root["meta/episode_ends"][:]
@@ -82,8 +70,6 @@ def episode_figure(demo, zarr_path: Path, first_episode: int, out_dir: Path, con
 
 def _gif(rows, columns, lo, hi, path: Path) -> None:
     """One GIF frame per figure column, the rows side by side."""
-    from PIL import Image
-
     images = []
     for c in range(len(columns)):
         fig = plt.figure(figsize=(2.2 * len(rows), 2.4))

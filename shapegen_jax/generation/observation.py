@@ -11,11 +11,16 @@ space:
   5. the composite is back-projected, moved to the robot base frame and cropped to the
      workspace box; `sampling.downsample` then picks N points.
 
-Steps 1, 2, 4 and 5 are one jitted jnp function (`composite_frame`), vmapped over a
-chunk of frames. Depths are metres; "no reading" is 0 in files and +inf inside.
+Steps 1, 2, 4 and 5 are one jitted jnp function (`composite_frames`), vmapped over a
+chunk of frames; `composite_chunks` feeds it a demo's frames (`SourceFrames`, decoded
+once) chunk by chunk and `observe_episode` downsamples every frame. Depths are metres;
+"no reading" is 0 in files and +inf inside.
 """
 
 from __future__ import annotations
+
+import time
+from typing import Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +28,9 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
+from shapegen_jax.errors import GenerationError
+from shapegen_jax.generation import sampling
+from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.geometry import se3
 
 
@@ -164,3 +172,141 @@ def composite_frames(depth, empty, remove_mask, keep_mask, object_depth, offsets
                                                camera_to_base, box_min, box_max,
                                                foreground_threshold)
     return jax.vmap(one)(depth, remove_mask, keep_mask, object_depth, offsets)
+
+
+class SourceFrames:
+    """The source episode decoded once and shared by every substitution: depth as
+    uint16 sensor units (exact, half the memory of float32) and the masks to remove
+    (the substituted objects) and to keep still (every other object). Memory: one
+    episode, [L, H, W] x (2 + 1 + 1) bytes."""
+
+    def __init__(self, demo, object_names: str | Sequence[str], max_frames: int = 0):
+        """object_names: the substituted object(s), whose pixels are removed."""
+        names = {object_names} if isinstance(object_names, str) else set(object_names)
+        self.demo = demo
+        self.object_names = names
+        self.length = min(demo.num_frames, max_frames) if max_frames else demo.num_frames
+        scale = demo.camera.depth_scale
+        self.depth_units = np.stack([np.round(demo.depth(t) / scale).astype(np.uint16)
+                                     for t in range(self.length)])
+        shape = self.depth_units.shape
+        self.remove = np.zeros(shape, bool)
+        self.keep = np.zeros(shape, bool)
+        for name in demo.objects:
+            target = self.remove if name in names else self.keep
+            for t in range(self.length):
+                target[t] |= demo.mask(name, t)
+
+    def depth(self, frames: np.ndarray) -> np.ndarray:
+        """[C] frame indices -> [C, H, W] float32 metres."""
+        return self.depth_units[frames].astype(np.float32) * np.float32(
+            self.demo.camera.depth_scale)
+
+
+def workspace_box(box: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The crop box x0,x1,y0,y1,z0,z1 (base frame, m) -> (min [3], max [3]); empty: no crop."""
+    if not box:
+        return np.full(3, -np.inf, np.float32), np.full(3, np.inf, np.float32)
+    if len(box) != 6 or any(box[2 * i] >= box[2 * i + 1] for i in range(3)):
+        raise GenerationError(f"workspace: expected x0,x1,y0,y1,z0,z1 with each min < max, "
+                              f"got {list(box)}")
+    box = np.asarray(box, np.float32)
+    return box[0::2], box[1::2]
+
+
+def composite_chunks(frames: SourceFrames,
+                     objects: Sequence[tuple[ObjectRenderer, np.ndarray]],
+                     offsets: np.ndarray, config: GenerationConfig,
+                     timings: dict | None = None,
+                     frame_indices: Sequence[int] | None = None) -> Iterator[tuple]:
+    """Step 4 up to the crop, chunk by chunk. objects: (renderer, [L, 4, 4] poses ->
+    camera) of every substituted object; none: the source scene minus the removed
+    objects. frame_indices: only these frames (default all). Yields (frame indices
+    [C], composite depth [C, H, W], base points [C, H*W, 3], keep [C, H*W]) as numpy
+    arrays."""
+    camera = frames.demo.camera
+    box_min, box_max = workspace_box(config.workspace)
+    empty = jnp.asarray(frames.demo.empty_depth, jnp.float32)
+    intrinsics = jnp.asarray(camera.intrinsics, jnp.float32)
+    c2b = jnp.asarray(camera.T_c2b, jnp.float32)
+    timings = timings if timings is not None else {}
+    size = config.chunk_frames
+    order = (np.arange(frames.length) if frame_indices is None
+             else np.asarray(frame_indices, np.int64))
+    for start in range(0, len(order), size):
+        began = time.perf_counter()
+        real = order[start:start + size]
+        # Pad the last chunk to the jitted chunk size, so there is one compilation.
+        index = np.concatenate([real, np.full(size - len(real), real[-1])])
+        drawn = np.full((size, camera.height, camera.width), np.inf, np.float32)
+        for renderer, poses in objects:
+            for i, t in enumerate(real):
+                drawn[i] = np.minimum(drawn[i], renderer.render(poses[t]))
+        rendered = time.perf_counter()
+        composite, points, keep = composite_frames(
+            jnp.asarray(frames.depth(index)), empty, jnp.asarray(frames.remove[index]),
+            jnp.asarray(frames.keep[index]), jnp.asarray(drawn),
+            jnp.asarray(offsets[index], jnp.float32), intrinsics, c2b, box_min, box_max,
+            config.foreground_threshold)
+        out = (real, np.asarray(composite)[:len(real)], np.asarray(points)[:len(real)],
+               np.asarray(keep)[:len(real)])
+        done = time.perf_counter()
+        timings["render"] = timings.get("render", 0.0) + rendered - began
+        timings["composite"] = timings.get("composite", 0.0) + done - rendered
+        yield out
+
+
+def observe_episode(frames: SourceFrames, objects: Sequence[tuple[ObjectRenderer, np.ndarray]],
+                    offsets, config: GenerationConfig, timings: dict | None = None,
+                    seed: int = 0, pool: sampling.SamplerPool | None = None) -> np.ndarray:
+    """All observations of an episode: [L, N, 3] float32 base-frame points; objects as
+    in composite_chunks. With a pool,
+    chunk k+1 is composited while the workers downsample chunk k; at most two chunks are
+    in flight, so memory stays bounded."""
+    timings = timings if timings is not None else {}
+    own_pool = pool is None
+    pool = pool or sampling.SamplerPool(0)
+    out = np.empty((frames.length, config.num_points, 3), np.float32)
+    pending: list[tuple[int, object]] = []
+
+    def collect(keep_last: int) -> None:
+        began = time.perf_counter()
+        while len(pending) > keep_last:
+            t, future = pending.pop(0)
+            out[t] = future.result()
+        timings["sample_wait"] = timings.get("sample_wait", 0.0) + time.perf_counter() - began
+
+    try:
+        for real, _, points, keep in composite_chunks(frames, objects, offsets, config,
+                                                      timings):
+            began = time.perf_counter()
+            for i, t in enumerate(real):
+                pending.append((int(t), pool.submit(points[i][keep[i]], config.num_points,
+                                                    config.sampling, config.oversample,
+                                                    seed + int(t))))
+            timings["sample"] = timings.get("sample", 0.0) + time.perf_counter() - began
+            collect(keep_last=config.chunk_frames)
+        collect(keep_last=0)
+    finally:
+        if own_pool:
+            pool.close()
+    return out
+
+
+def cropped_clouds(depths: np.ndarray, demo, config: GenerationConfig) -> list[np.ndarray]:
+    """Back-projected, base-frame, workspace-cropped clouds of depth images [C, H, W]
+    (m, 0 or inf = no reading), the way generation crops its composites: a composite
+    with nothing removed, everything kept still, no object and no offset."""
+    camera = demo.camera
+    count = len(depths)
+    shape = (count, camera.height, camera.width)
+    box_min, box_max = workspace_box(config.workspace)
+    depths = np.where(np.isfinite(depths), depths, 0.0).astype(np.float32)
+    _, points, keep = composite_frames(
+        jnp.asarray(depths), jnp.asarray(demo.empty_depth, jnp.float32),
+        jnp.zeros(shape, bool), jnp.ones(shape, bool), jnp.full(shape, jnp.inf, jnp.float32),
+        jnp.zeros((count, 3), jnp.float32), jnp.asarray(camera.intrinsics, jnp.float32),
+        jnp.asarray(camera.T_c2b, jnp.float32), box_min, box_max,
+        config.foreground_threshold)
+    points, keep = np.asarray(points), np.asarray(keep)
+    return [p[k] for p, k in zip(points, keep)]

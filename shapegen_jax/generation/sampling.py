@@ -16,6 +16,9 @@ Fewer input points than N are padded by repeating points (DP3 expects exactly N)
 
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
+
 import fpsample
 import numpy as np
 from scipy.spatial import cKDTree
@@ -121,17 +124,12 @@ class SamplerPool:
         self.workers = int(workers)
         self._executor = None
         if self.workers > 0:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-
             self._executor = ProcessPoolExecutor(
                 self.workers, mp_context=multiprocessing.get_context("spawn"))
 
     def submit(self, points: np.ndarray, count: int, method: str, oversample: float,
                seed: int):
         if self._executor is None:
-            from concurrent.futures import Future
-
             future = Future()
             future.set_result(downsample(points, count, method, oversample, seed))
             return future

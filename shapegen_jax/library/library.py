@@ -40,16 +40,20 @@ from shapegen_jax.errors import CheckpointError, ConfigError
 from shapegen_jax.library.composite import (RefineConfig, make_composite_warp,
                                             make_template_warp, to_metric, to_unit)
 from shapegen_jax.shapes.mesh_io import Normalization
-from shapegen_jax.shapes.sdf_samples import SDFSampleConfig, sample_surface, training_samples
+from shapegen_jax.shapes.sample_cache import training_samples
+from shapegen_jax.shapes.samplers import SDFSampleConfig, sample_surface
 from shapegen_jax.shapes.sources import ShapeLike, ShapeRecord, as_record
 from shapegen_jax.training.fit_sdf import (SDFFitConfig, fit_sdfs, init_sdf_params,
                                            stack_samples)
 from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, fit_warps,
                                             init_warp_params, near_surface)
+from shapegen_jax.utils.cache import ContentCache, content_key
 from shapegen_jax.utils.config_flags import from_dict, to_dict
 
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
+PLUG_NAMESPACE = "plugs"  # plug cache entries: <cache root>/plugs/<key>/warp.npz
+PLUG_FILE = "warp.npz"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,13 +128,14 @@ class ShapeLibrary:
     def build(cls, meshes: Sequence[ShapeLike], template: int | str = 0,
               config: LibraryConfig = LibraryConfig(), category: str = "", seed: int = 0,
               checkpoint_dir: Path | str | None = None, progress: bool = True,
-              **load_options) -> "ShapeLibrary":
+              sample_cache: Path | str | None = None, **load_options) -> "ShapeLibrary":
         """Fits the SDFs of all shapes and the warps W_0j from the template to the rest.
 
         meshes: trimesh meshes (metres, canonical frame), paths, ProceduralShapes or
           ShapeRecords. At least 2.
         template: index or name of the template shape.
         checkpoint_dir: orbax checkpoints of the SDF and warp fits (resumable).
+        sample_cache: root of the GT SDF sample cache (None: utils.cache.default_root()).
         load_options: up_axis, front_axis, metric_size for paths.
         """
         if len(meshes) < 2:
@@ -155,11 +160,11 @@ class ShapeLibrary:
         began = time.perf_counter()
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
         sdf_params, sdf_metrics = _fit_shape_sdfs(records, config, seed,
-                                                  ckpt and ckpt / "sdf", progress)
+                                                  ckpt and ckpt / "sdf", progress, sample_cache)
         seconds_sdf = time.perf_counter() - began
         warp_params, warp_metrics = _fit_template_warps(
             records[0], records[1:], _take(sdf_params, slice(1, None)), config, seed,
-            ckpt and ckpt / "warp", progress)
+            ckpt and ckpt / "warp", progress, sample_cache)
         seconds_warps = time.perf_counter() - began - seconds_sdf
         identity = init_warp_params(config.warp.model, shape_key(seed, records[0].name)[None])
         metrics = [dict(sdf_metrics[0], template=True)]
@@ -171,18 +176,18 @@ class ShapeLibrary:
                             "num_warps": len(records) - 1})
 
     def add_shape(self, mesh: ShapeLike, name: str | None = None, progress: bool = True,
-                  **load_options) -> int:
+                  sample_cache: Path | str | None = None, **load_options) -> int:
         """Adds one shape in O(1): fits its SDF and W_0j only; every other parameter
-        stays bit-identical. Returns the new shape's index."""
+        stays bit-identical. Returns the new shape's index. sample_cache: as in build."""
         return self.add_shapes([mesh], [name] if name else None, progress,
-                               **load_options)[0]
+                               sample_cache=sample_cache, **load_options)[0]
 
     def add_shapes(self, meshes: Sequence[ShapeLike], names: Sequence[str] | None = None,
                    progress: bool = True, checkpoint_dir: Path | str | None = None,
-                   **load_options) -> list[int]:
+                   sample_cache: Path | str | None = None, **load_options) -> list[int]:
         """Adds K shapes at once: their K SDFs in one vmapped fit, then their K warps
         W_0j in another; every existing parameter stays bit-identical. Returns the new
-        shapes' indices."""
+        shapes' indices. sample_cache: as in build."""
         if names is not None and len(names) != len(meshes):
             raise ConfigError(f"add_shapes: {len(meshes)} meshes but {len(names)} names")
         first = len(self.records)
@@ -197,10 +202,10 @@ class ShapeLibrary:
         _unique_names(records, taken=self.names)
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
         sdf_params, sdf_metrics = _fit_shape_sdfs(records, self.config, self.seed,
-                                                  ckpt and ckpt / "sdf", progress)
+                                                  ckpt and ckpt / "sdf", progress, sample_cache)
         warp_params, warp_metrics = _fit_template_warps(
             self.records[0], records, sdf_params, self.config, self.seed,
-            ckpt and ckpt / "warp", progress)
+            ckpt and ckpt / "warp", progress, sample_cache)
         self.records.extend(records)
         self.sdf_params = _concat([self.sdf_params, sdf_params])
         self.warp_params = _concat([self.warp_params, warp_params])
@@ -209,26 +214,47 @@ class ShapeLibrary:
 
     def plug(self, mesh_a: ShapeLike, name: str = "plugged", progress: bool = True,
              checkpoint_dir: Path | str | None = None, cache_dir: Path | str | None = None,
-             **load_options) -> "PluggedShape":
+             sample_cache: Path | str | None = None, **load_options) -> "PluggedShape":
         """Trains W_a0 (scan S_a -> template) and returns a PluggedShape that maps S_a's
         points onto every library shape.
 
-        cache_dir: keep W_a0 there, keyed by everything it depends on (the template's
-        SDF and mesh, S_a's mesh, the warp config and seed, the name), and reuse it:
-        generating from several demos of one scanned object plugs it once."""
+        cache_dir: a cache root; keep W_a0 in <cache_dir>/plugs/<key>/, keyed by
+        everything it depends on (the template's SDF and mesh, S_a's mesh, the warp
+        config and seed, the name), and reuse it: generating from several demos of one
+        scanned object plugs it once. None: no plug cache.
+        sample_cache: root of the GT SDF sample cache (None: utils.cache.default_root())."""
         record = as_record(mesh_a, name=name, category=self.category, **load_options)
         began = time.perf_counter()
-        cached = Path(cache_dir) / f"plug_{self._plug_key(record)}.npz" if cache_dir else None
-        if cached is not None and cached.is_file():
-            with np.load(cached) as data:
-                leaves = [jnp.asarray(data[f"leaf_{i}"]) for i in range(len(data.files) - 1)]
-                losses = data["final_losses"].tolist()
-            structure = jax.tree_util.tree_structure(_take(self.warp_params, slice(0, 1)))
-            return PluggedShape(library=self, record=record,
-                                warp_params=jax.tree_util.tree_unflatten(structure, leaves),
-                                seconds=time.perf_counter() - began, final_losses=losses,
-                                cached=True)
-        samples = training_samples(record.mesh_unit, self.config.samples)
+        if not cache_dir:
+            return self._train_plug(record, began, checkpoint_dir, progress, sample_cache)
+        trained: list[PluggedShape] = []
+
+        def build(folder: Path) -> None:
+            plugged = self._train_plug(record, began, checkpoint_dir, progress, sample_cache)
+            leaves = jax.tree_util.tree_leaves(plugged.warp_params)
+            np.savez(folder / PLUG_FILE, final_losses=np.asarray(plugged.final_losses),
+                     **{f"leaf_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+            trained.append(plugged)
+
+        folder, _ = ContentCache(cache_dir, PLUG_NAMESPACE).folder(self._plug_key(record),
+                                                                    build)
+        if trained:
+            return trained[0]
+        with np.load(folder / PLUG_FILE) as data:
+            leaves = [jnp.asarray(data[f"leaf_{i}"]) for i in range(len(data.files) - 1)]
+            losses = data["final_losses"].tolist()
+        structure = jax.tree_util.tree_structure(_take(self.warp_params, slice(0, 1)))
+        return PluggedShape(library=self, record=record,
+                            warp_params=jax.tree_util.tree_unflatten(structure, leaves),
+                            seconds=time.perf_counter() - began, final_losses=losses,
+                            cached=True)
+
+    def _train_plug(self, record: ShapeRecord, began: float,
+                    checkpoint_dir: Path | str | None, progress: bool,
+                    sample_cache: Path | str | None) -> "PluggedShape":
+        """Fits W_a0 from S_a's samples near its surface to the template's SDF."""
+        samples = training_samples(record.mesh_unit, self.config.samples,
+                                   cache_dir=sample_cache)
         points, sdf = near_surface(samples.points, samples.sdf, self.config.warp_band)
         result = fit_warps(points[None], sdf[None], _take(self.sdf_params, slice(0, 1)),
                            self.config.sdf.model, shape_key(self.seed, record.name)[None],
@@ -236,32 +262,22 @@ class ShapeLibrary:
                            **_surface_pair(record, [self.records[0]], self.config, False),
                            checkpoint_dir=checkpoint_dir, progress=progress,
                            names=[f"{record.name}->{self.names[0]}"])
-        plugged = PluggedShape(library=self, record=record, warp_params=result.params,
-                               seconds=time.perf_counter() - began,
-                               final_losses=result.losses[0, -1].tolist())
-        if cached is not None:
-            cached.parent.mkdir(parents=True, exist_ok=True)
-            leaves = jax.tree_util.tree_leaves(result.params)
-            partial = cached.with_suffix(".tmp.npz")
-            np.savez(partial, final_losses=np.asarray(plugged.final_losses),
-                     **{f"leaf_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
-            partial.replace(cached)
-        return plugged
+        return PluggedShape(library=self, record=record, warp_params=result.params,
+                            seconds=time.perf_counter() - began,
+                            final_losses=result.losses[0, -1].tolist())
 
     def _plug_key(self, record: ShapeRecord) -> str:
         """What W_a0 depends on, hashed: the template's SDF params and mesh, S_a's mesh
         and name, the warp, sample and band settings, and the seed."""
-        digest = hashlib.sha1()
-        for leaf in jax.tree_util.tree_leaves(_take(self.sdf_params, slice(0, 1))):
-            digest.update(np.asarray(leaf).tobytes())
-        for mesh in (self.records[0].mesh, record.mesh):
-            digest.update(np.asarray(mesh.vertices, np.float64).tobytes())
-            digest.update(np.asarray(mesh.faces, np.int64).tobytes())
-        digest.update(json.dumps([to_dict(self.config.warp), to_dict(self.config.samples),
-                                  self.config.warp_band, self.config.warp_surface_points,
-                                  self.seed, record.name], sort_keys=True,
-                                 default=str).encode())
-        return digest.hexdigest()[:24]
+        params = [np.asarray(leaf)
+                  for leaf in jax.tree_util.tree_leaves(_take(self.sdf_params, slice(0, 1)))]
+        meshes = [array for mesh in (self.records[0].mesh, record.mesh)
+                  for array in (np.asarray(mesh.vertices, np.float64),
+                                np.asarray(mesh.faces, np.int64))]
+        return content_key(params, meshes,
+                           [to_dict(self.config.warp), to_dict(self.config.samples),
+                            self.config.warp_band, self.config.warp_surface_points,
+                            self.seed, record.name])
 
     # ------------------------------------------------------------------ queries
 
@@ -465,9 +481,11 @@ def _jitted_template_map(warp_model, sdf_model, refine_config):
 
 
 def _fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed: int,
-                    checkpoint_dir: Path | None, progress: bool) -> tuple[dict, list[dict]]:
+                    checkpoint_dir: Path | None, progress: bool,
+                    sample_cache: Path | str | None = None) -> tuple[dict, list[dict]]:
     """Fits the SDFs of `records` in one vmapped run. Returns stacked params, metrics."""
-    samples = [training_samples(r.mesh_unit, config.samples) for r in records]
+    samples = [training_samples(r.mesh_unit, config.samples, cache_dir=sample_cache)
+               for r in records]
     data = stack_samples([s.points for s in samples], [s.sdf for s in samples])
     result = fit_sdfs(data, _stack_keys(seed, [r.name for r in records]), config.sdf,
                       checkpoint_dir=checkpoint_dir, progress=progress,
@@ -479,9 +497,10 @@ def _fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed:
 
 def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], target_params,
                         config: LibraryConfig, seed: int, checkpoint_dir: Path | None,
-                        progress: bool) -> tuple[dict, list[dict]]:
+                        progress: bool,
+                        sample_cache: Path | str | None = None) -> tuple[dict, list[dict]]:
     """Fits W_0j for every target in one vmapped run. Returns stacked params, metrics."""
-    samples = training_samples(template.mesh_unit, config.samples)
+    samples = training_samples(template.mesh_unit, config.samples, cache_dir=sample_cache)
     points, sdf = near_surface(samples.points, samples.sdf, config.warp_band)
     names = [r.name for r in targets]
     result = fit_warps(points, sdf, target_params, config.sdf.model,

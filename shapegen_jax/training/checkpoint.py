@@ -4,6 +4,7 @@ A training run writes `{params, opt_state}` pytrees under one directory, every N
 together with a fingerprint of everything that determines the run (config, data, keys).
 Restarting with the same fingerprint continues from the latest step; a different
 fingerprint is refused, because silently mixing two runs would give a wrong result.
+`loop.train` drives it; `loop.Schedule.chunk_end` keeps chunks from crossing a save.
 """
 
 from __future__ import annotations
@@ -33,16 +34,6 @@ def fingerprint(*parts: Any) -> str:
         else:
             digest.update(json.dumps(part, sort_keys=True, default=str).encode())
     return digest.hexdigest()[:16]
-
-
-def chunk_end(step: int, total_steps: int, steps_per_call: int, checkpoint_every: int) -> int:
-    """Where the jitted chunk that starts at `step` ends: after `steps_per_call` steps,
-    but never past the run's end or the next checkpoint boundary, so that a resumed run
-    replays exactly the chunks of an uninterrupted one."""
-    end = min(step + steps_per_call, total_steps)
-    if checkpoint_every > 0:
-        end = min(end, (step // checkpoint_every + 1) * checkpoint_every)
-    return end
 
 
 class TrainingCheckpointer:
@@ -78,6 +69,11 @@ class TrainingCheckpointer:
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep,
                                                enable_async_checkpointing=False)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    @property
+    def enabled(self) -> bool:
+        """Whether this run writes checkpoints (a directory was given and every > 0)."""
+        return self._manager is not None
 
     def restore_or(self, state: Any) -> tuple[int, Any]:
         """The latest saved (step, state), or (0, state) if nothing was saved."""

@@ -1,17 +1,19 @@
-"""Fits K neural SDFs at once: one jit-compiled step, `jax.vmap`ped over stacked params.
+"""Fits K neural SDFs at once: one jit-compiled step, `jax.vmap`ped over stacked params
+and sharded over devices (`loop.train`).
 
 The K networks share an architecture, so their parameters stack along a leading axis
-and one XLA program trains all of them (the brax population pattern). Each shape has its
-own key, split into an init key and a data key; the batch of step s of shape k is drawn
-with `fold_in(data_key_k, s)`, so a shape's result depends only on its own key and data.
-That is what makes a vmapped fit equal to K separate fits, and a resumed fit equal to
-an uninterrupted one.
+and one XLA program trains all of them. This module holds what is specific to SDFs: the
+config, the samples, the loss and the batch draw (the `Objective`), and evaluation. Each
+shape has its own key, split into an init key and a data key; the batch of step s of
+shape k is drawn with `fold_in(data_key_k, s)`, so a shape's result depends only on its
+own key and data. That is what makes a vmapped fit equal to K separate fits, a sharded
+fit equal to a single-device one, and a resumed fit equal to an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
+import functools
 from pathlib import Path
 from typing import Callable
 
@@ -20,11 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
+from jax.sharding import Mesh
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model
-from shapegen_jax.training.checkpoint import TrainingCheckpointer, chunk_end, fingerprint
+from shapegen_jax.training import loop
+from shapegen_jax.training.checkpoint import fingerprint
 from shapegen_jax.utils.config_flags import to_dict
 
 
@@ -106,10 +109,11 @@ def sdf_loss(predicted: jax.Array, target: jax.Array, clamp: float) -> jax.Array
 
 
 def init_sdf_params(config: SDFFitConfig, init_keys: jax.Array):
-    """Stacked parameters of K SDF networks. init_keys: [K, 2] -> pytree with leading K."""
-    model = make_sdf_model(config.model)
-    dummy = jnp.zeros((1, 3), jnp.float32)
-    return jax.vmap(lambda key: model.init(key, dummy))(init_keys)
+    """Stacked parameters of K SDF networks. init_keys: [K, 2] -> pytree with leading K.
+
+    Traceable (a vmap), so it may run inside a caller's jit.
+    """
+    return jax.vmap(loop.point_model_init(make_sdf_model(config.model)))(init_keys)
 
 
 def make_sdf_apply(model_config: SDFModelConfig) -> Callable:
@@ -118,28 +122,28 @@ def make_sdf_apply(model_config: SDFModelConfig) -> Callable:
     return model.apply
 
 
-def _make_train_chunk(config: SDFFitConfig):
-    """A jitted function that runs `steps_per_call` steps for all K shapes at once."""
+@functools.lru_cache(maxsize=None)
+def _objective(config: SDFFitConfig) -> loop.Objective:
+    """One shape's init, batch draw and loss (cached: it keys the compiled chunk).
+
+    data: {"points": [N, 3], "sdf": [N], "count": []}; a batch is `batch_size` of the
+    first `count` rows, (points [B, 3], sdf [B]).
+    """
     apply = make_sdf_apply(config.model)
-    tx = make_optimizer(config)
 
-    def loss_fn(params, points, target):
-        return sdf_loss(apply(params, points), target, config.clamp)
+    def sample(data, data_key, step):
+        index = jax.random.randint(jax.random.fold_in(data_key, step),
+                                   (config.batch_size,), 0, data["count"])
+        return data["points"][index], data["sdf"][index]
 
-    def one_shape(params, opt_state, points, sdf, count, data_key, steps):
-        def body(carry, step):
-            params, opt_state = carry
-            index = jax.random.randint(jax.random.fold_in(data_key, step),
-                                       (config.batch_size,), 0, count)
-            loss, grads = jax.value_and_grad(loss_fn)(params, points[index], sdf[index])
-            updates, opt_state = tx.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), loss
+    def loss(params, batch, step):
+        points, target = batch
+        value = sdf_loss(apply(params, points), target, config.clamp)
+        return value, value[None]
 
-        (params, opt_state), losses = jax.lax.scan(body, (params, opt_state), steps)
-        return params, opt_state, losses
-
-    chunk = jax.vmap(one_shape, in_axes=(0, 0, 0, 0, 0, 0, None))
-    return jax.jit(chunk, donate_argnums=(0, 1)), tx
+    return loop.Objective(init=loop.point_model_init(make_sdf_model(config.model)),
+                          sample=sample, loss=loss, optimizer=make_optimizer(config),
+                          term_names=("loss",))
 
 
 @dataclasses.dataclass
@@ -158,53 +162,35 @@ def shape_keys(seed: int, num_shapes: int) -> jax.Array:
 
 def fit_sdfs(data: SDFTrainingData, keys: jax.Array, config: SDFFitConfig,
              checkpoint_dir: Path | str | None = None, progress: bool = True,
-             names: list[str] | None = None) -> SDFFitResult:
-    """Fits K SDFs to their samples in one vmapped, jitted loop.
+             names: list[str] | None = None, mesh: Mesh | None = None,
+             on_chunk: loop.OnChunk | None = None) -> SDFFitResult:
+    """Fits K SDFs to their samples in one vmapped, jitted loop, sharded over devices.
 
     data: samples of K shapes. keys: [K, 2], one key per shape (see `shape_keys`).
     checkpoint_dir: where orbax checkpoints go; an interrupted fit with the same data,
       keys and config resumes from the latest one.
+    names: one label per shape for the progress bar.
+    mesh: a Mesh with a "shapes" axis to shard over; None: all local devices.
+    on_chunk: progress callback (`loop.train`); None: a tqdm bar unless not `progress`.
     """
     num_shapes = data.points.shape[0]
     chex.assert_shape(data.sdf, (num_shapes, data.points.shape[1]))
     chex.assert_shape(keys, (num_shapes, 2))
-    init_keys, data_keys = jax.vmap(lambda k: jax.random.split(k, 2), out_axes=1)(keys)
-    train_chunk, tx = _make_train_chunk(config)
-    params = init_sdf_params(config, init_keys)
-    opt_state = jax.vmap(tx.init)(params)
-    state = {"params": params, "opt_state": opt_state}
-
     run_id = fingerprint(to_dict(config), np.asarray(keys), np.asarray(data.counts),
                          np.asarray(data.points[:, :64]), np.asarray(data.sdf[:, :64]))
-    checkpointer = TrainingCheckpointer(checkpoint_dir, run_id, config.checkpoint_every)
-    start, state = checkpointer.restore_or(state)
+    result = loop.train(
+        _objective(config), keys, {"points": data.points, "sdf": data.sdf,
+                                   "count": data.counts},
+        loop.Schedule.of(config), run_id, checkpoint_dir=checkpoint_dir, mesh=mesh,
+        on_chunk=on_chunk, progress=progress, names=names,
+        desc=f"fit {num_shapes} SDF" + ("s" if num_shapes > 1 else ""))
+    return SDFFitResult(params=result.params, losses=result.totals, seconds=result.seconds)
 
-    losses = np.zeros((num_shapes, config.steps), np.float32)
-    bar = tqdm(total=config.steps, initial=start, disable=not progress, unit="step",
-               desc=f"fit {num_shapes} SDF" + ("s" if num_shapes > 1 else ""))
-    began = time.perf_counter()
-    step = start
-    while step < config.steps:
-        end = chunk_end(step, config.steps, config.steps_per_call, config.checkpoint_every)
-        steps = jnp.arange(step, end, dtype=jnp.int32)
-        p, o, chunk_losses = train_chunk(state["params"], state["opt_state"], data.points,
-                                         data.sdf, data.counts, data_keys, steps)
-        state = {"params": p, "opt_state": o}
-        chunk_losses = np.asarray(chunk_losses)
-        losses[:, step:end] = chunk_losses
-        step = end
-        checkpointer.maybe_save(step, state, force=step == config.steps)
-        bar.update(len(steps))
-        last = chunk_losses[:, -1]
-        postfix = {"loss_mean": f"{last.mean():.2e}", "loss_max": f"{last.max():.2e}"}
-        if names and len(names) <= 4:
-            postfix = {n: f"{v:.2e}" for n, v in zip(names, last)}
-        bar.set_postfix(postfix)
-    bar.close()
-    jax.block_until_ready(state["params"])
-    seconds = time.perf_counter() - began
-    checkpointer.close()
-    return SDFFitResult(params=state["params"], losses=losses, seconds=seconds)
+
+@functools.lru_cache(maxsize=None)
+def _jitted_evaluate(model_config: SDFModelConfig) -> Callable:
+    """params [K, ...], points [K, C, 3] -> sdf [K, C] (cached: compiles once per shape)."""
+    return jax.jit(jax.vmap(make_sdf_apply(model_config)))
 
 
 def evaluate_sdf(model_config: SDFModelConfig, params, points: jax.Array,
@@ -213,14 +199,6 @@ def evaluate_sdf(model_config: SDFModelConfig, params, points: jax.Array,
 
     Returns [K, N] as numpy, evaluating in chunks of `chunk` points so memory stays flat.
     """
-    apply = make_sdf_apply(model_config)
-    batched = jax.jit(jax.vmap(apply))
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 3)
-    num = points.shape[1]
-    chunk = min(chunk, num)
-    # Pad to whole chunks so every call has the same shape and compiles once.
-    padded = jnp.pad(points, ((0, 0), (0, -num % chunk), (0, 0)))
-    out = [np.asarray(batched(params, padded[:, s:s + chunk]))
-           for s in range(0, padded.shape[1], chunk)]
-    return np.concatenate(out, axis=1)[:, :num]
+    return loop.apply_in_chunks(_jitted_evaluate(model_config), params, points, chunk)

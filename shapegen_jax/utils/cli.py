@@ -8,6 +8,7 @@ from typing import Callable
 from absl import app
 
 from shapegen_jax.errors import ShapeGenError
+from shapegen_jax.utils.xla_cache import enable_compilation_cache
 
 
 def run(main: Callable[[list[str]], None]) -> None:
@@ -16,8 +17,6 @@ def run(main: Callable[[list[str]], None]) -> None:
     JAX's persistent compilation cache is on (utils/xla_cache.py)."""
 
     def guarded(argv):
-        from shapegen_jax.utils.xla_cache import enable_compilation_cache
-
         enable_compilation_cache()
         try:
             return main(argv)

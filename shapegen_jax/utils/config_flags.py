@@ -26,16 +26,20 @@ _FIELD_COMMENT = re.compile(r"^\s*(\w+)\s*:[^#]*#\s*(.+?)\s*$")
 
 
 def field_help(cls) -> dict[str, str]:
-    """Trailing comments of the fields of dataclass `cls`, by field name."""
-    try:
-        source = inspect.getsource(cls)
-    except (OSError, TypeError):
-        return {}
+    """Trailing comments of the fields of dataclass `cls` and of the dataclasses it
+    extends, by field name (the subclass's comment wins)."""
     helps = {}
-    for line in source.splitlines():
-        match = _FIELD_COMMENT.match(line)
-        if match:
-            helps.setdefault(match.group(1), match.group(2))
+    for klass in cls.__mro__:
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            source = inspect.getsource(klass)
+        except (OSError, TypeError):
+            continue
+        for line in source.splitlines():
+            match = _FIELD_COMMENT.match(line)
+            if match:
+                helps.setdefault(match.group(1), match.group(2))
     return helps
 
 
@@ -128,22 +132,3 @@ def replace_path(config, dotted: str, value):
         return dataclasses.replace(config, **{head: replace_path(getattr(config, head), rest,
                                                                   value)})
     return dataclasses.replace(config, **{head: value})
-
-
-def define_experiment_flags(cls, flag_values: flags.FlagValues = flags.FLAGS) -> None:
-    """Flags of an experiment: every field of its config, plus --quick."""
-    define_flags(cls, flag_values=flag_values)
-    flags.DEFINE_boolean("quick", False, "tiny settings that finish in under a minute "
-                         "(used by the tests); flags given explicitly still win",
-                         flag_values=flag_values)
-
-
-def config_from_flags(cls, quick: dict[str, Any], flag_values: flags.FlagValues = flags.FLAGS):
-    """The experiment's config from its flags. With --quick, the `quick` overrides
-    (dotted field paths, e.g. "fit.steps") replace every value not given explicitly."""
-    config = from_flags(cls, flag_values)
-    if flag_values["quick"].value:
-        for dotted, value in quick.items():
-            if not flag_values[dotted.replace(".", "_")].present:
-                config = replace_path(config, dotted, value)
-    return config

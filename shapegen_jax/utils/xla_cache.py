@@ -11,7 +11,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from shapegen_jax.shapes.sdf_samples import CACHE_ENV_VAR
+import jax
+
+from shapegen_jax.utils.cache import CACHE_ENV_VAR
 
 # Compilations shorter than this are not worth a disk write and read.
 MIN_COMPILE_SECONDS = 0.1
@@ -29,8 +31,6 @@ def cache_dir() -> Path:
 
 def enable_compilation_cache() -> Path:
     """Points JAX's persistent compilation cache at cache_dir(). Returns the folder."""
-    import jax
-
     path = cache_dir()
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))

@@ -1,4 +1,4 @@
-"""Shape Library curation, the run behind `experiments/train_library.py`.
+"""Shape Library curation: the run behind `experiments/train_library.py`.
 
     python experiments/train_library.py --category mug
 
@@ -18,9 +18,10 @@ import numpy as np
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.library.library import LibraryConfig, ShapeLibrary
-from shapegen_jax.shapes.sdf_samples import sample_surface
+from shapegen_jax.shapes.samplers import sample_surface
 from shapegen_jax.shapes.sources import resolve_shapes
-from shapegen_jax.utils.config_flags import save_json, to_dict
+from shapegen_jax.runs.workspace import Workspace, save_config
+from shapegen_jax.utils.config_flags import save_json
 from shapegen_jax.visualization.figures import point_sets_figure
 
 
@@ -39,16 +40,17 @@ class TrainLibraryConfig:
     metric_size: float = 0.0  # largest extent of mesh_dir shapes in metres; 0: category's.
     seed: int = 0  # run seed: network inits and batches.
     library: LibraryConfig = LibraryConfig()
-    out: str = ""  # library directory; "": libraries/<category>.
-    out_dir: str = ""  # metrics, config and figure; "": results/train_library_<category>.
+    out: str = ""  # library directory; "": <workdir>/libraries/<category>.
+    out_dir: str = ""  # metrics, config and figure; "": <workdir>/results/train_library_<category>.
     checkpoint_dir: str = ""  # orbax checkpoints of the fits (resumable); "": <out>.ckpt.
     figure_points: int = 3000  # template points drawn in the correspondence figure.
 
-    def library_dir(self) -> Path:
-        return Path(self.out or f"libraries/{self.category}")
+    def library_dir(self, workspace: Workspace) -> Path:
+        return Path(self.out) if self.out else workspace.library(self.category)
 
-    def results_dir(self) -> Path:
-        return Path(self.out_dir or f"results/train_library_{self.category}")
+    def results_dir(self, workspace: Workspace) -> Path:
+        return (Path(self.out_dir) if self.out_dir
+                else workspace.results(f"train_library_{self.category}"))
 
 
 # The default libraries' shape filters: the synthetic kettle tasks hold a side handle
@@ -80,28 +82,38 @@ QUICK = {
 }
 
 
-def run_train_library(config: TrainLibraryConfig, progress: bool = True) -> dict:
+def library_records(category: str, num_shapes: int, first_seed: int = 0, where: str = "auto",
+                    **mesh_options) -> list:
+    """The ShapeRecords of a library: num_shapes procedural shapes from first_seed whose
+    params match `where` ("auto": DEFAULT_WHERE of the category), or mesh_options'
+    mesh_dir files."""
+    return resolve_shapes(category, num_shapes, first_seed=first_seed,
+                          where=DEFAULT_WHERE.get(category, "") if where == "auto" else where,
+                          **mesh_options)
+
+
+def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
+        progress: bool = True) -> dict:
     """Builds and saves the library; writes metrics.json, config.json and the figure."""
-    out_dir = config.results_dir()
+    out_dir = config.results_dir(workspace)
     out_dir.mkdir(parents=True, exist_ok=True)
-    save_json(to_dict(config), out_dir / "config.json")
-    records = resolve_shapes(config.category, config.num_shapes + 1,
-                             first_seed=config.first_seed, mesh_dir=config.mesh_dir,
-                             up_axis=config.up_axis, front_axis=config.front_axis or None,
-                             metric_size=config.metric_size or None,
-                             where=(DEFAULT_WHERE.get(config.category, "")
-                                    if config.where == "auto" else config.where))
+    save_config(config, workspace, out_dir)
+    records = library_records(config.category, config.num_shapes + 1, config.first_seed,
+                              config.where, mesh_dir=config.mesh_dir, up_axis=config.up_axis,
+                              front_axis=config.front_axis or None,
+                              metric_size=config.metric_size or None)
     if config.mesh_dir and len(records) < 2:
         raise ConfigError(f"{config.mesh_dir}: a library needs at least 2 shapes, found "
                           f"{len(records)}")
     template = config.template or 0
     began = time.perf_counter()
-    checkpoint_dir = config.checkpoint_dir or str(config.library_dir()) + ".ckpt"
+    library_dir = config.library_dir(workspace)
+    checkpoint_dir = config.checkpoint_dir or str(library_dir) + ".ckpt"
     library = ShapeLibrary.build(records, template=template, config=config.library,
                                  category=config.category, seed=config.seed,
                                  checkpoint_dir=checkpoint_dir, progress=progress)
     seconds_total = time.perf_counter() - began
-    path = library.save(config.library_dir())
+    path = library.save(library_dir)
 
     figure = correspondence_figure(library, config.figure_points, out_dir / "library.png",
                                    seed=config.seed)

@@ -1,6 +1,6 @@
 """Open-loop replay of an action / gripper trajectory in the embedded kinematic world.
 
-    from shapegen_jax.evaluation import replay
+    from shapegen_jax.world import replay
     result = replay.replay("hang_mug", layout, replay.ReplayObject(mug, scale=0.8),
                            start_pose, actions, gripper)
     result.success, result.reason, result.details
@@ -52,12 +52,15 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from shapegen_jax.demo.synthetic import expert as E
-from shapegen_jax.demo.synthetic import world as W
+from shapegen_jax.demo.format import ACTIONS_FILE, GRIPPER_FILE
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.evaluation import predicates as P
+from shapegen_jax.geometry import transforms as T
 from shapegen_jax.shapes import procedural
 from shapegen_jax.shapes.procedural import ProceduralShape
+from shapegen_jax.world import expert as E
+from shapegen_jax.world import predicates as P
+from shapegen_jax.world import scene as W
+from shapegen_jax.world.recording import WORLD_FILE
 
 SURFACE_SAMPLES = 1500      # object surface points for collision tests (~5 mm apart on a mug)
 
@@ -281,11 +284,11 @@ def replay(task: str, layout: W.Layout, obj: ReplayObject, start_pose: np.ndarra
     if attach is not None:
         held = start_pose.copy()
         held[:3, 3] += contact.shift
-        grasp = W.rigid_inverse(held) @ actions[attach]            # EE in the object frame
+        grasp = T.invert(held) @ actions[attach]            # EE in the object frame
         opens = np.nonzero(np.diff(gripper[attach:]) > P.WIDTH_EPS)[0]
         detach = attach + int(opens[0]) + 1 if len(opens) else None
         end = num if detach is None else detach
-        poses[attach:end] = actions[attach:end] @ W.rigid_inverse(grasp)
+        poses[attach:end] = actions[attach:end] @ T.invert(grasp)
         if detach is not None:
             poses[detach:] = poses[detach - 1]
         details["grasp_pose"] = grasp.tolist()
@@ -337,7 +340,7 @@ def _approach_penetration(obj, obj_pose: np.ndarray, actions: np.ndarray,
     depth = np.zeros(len(actions))
     if not len(actions):
         return depth
-    centre = W.apply(obj_pose, obj.centre[None])[0]
+    centre = T.apply(obj_pose, obj.centre[None])[0]
     reach = obj.radius + 0.5 * np.hypot(np.hypot(W.FINGER_DEPTH, W.FINGER_LENGTH),
                                         W.MAX_WIDTH + 2 * W.FINGER_THICKNESS)
     fingers = actions[:, :3, 3] + (W.FINGER_TIP_REACH - 0.5 * W.FINGER_LENGTH) * actions[:, :3, 2]
@@ -360,8 +363,6 @@ def replay_demo(demo_dir: str | Path) -> ReplayResult:
     """Replays a demo folder written by make.py: world.json gives the task, the props,
     each object's (category, seed, optional "scale" (default 1), start_pose_base) and
     which one is gripped; actions.npy and gripper.npy the trajectory."""
-    from shapegen_jax.demo.format import ACTIONS_FILE, GRIPPER_FILE
-    from shapegen_jax.demo.synthetic.make import WORLD_FILE
 
     root = Path(demo_dir)
     record = json.loads((root / WORLD_FILE).read_text())

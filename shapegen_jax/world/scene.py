@@ -21,6 +21,8 @@ import dataclasses
 import numpy as np
 import trimesh
 
+from shapegen_jax.geometry.transforms import apply, invert, pose, rot_z
+
 # --------------------------------------------------------------------------- camera
 
 # RealSense D435 depth stream at 424x240 (about 87° x 58° field of view): a calibrated
@@ -47,7 +49,7 @@ class Camera:
     @property
     def T_b2c(self) -> np.ndarray:
         """[4, 4] base -> camera."""
-        return rigid_inverse(self.T_c2b)
+        return invert(self.T_c2b)
 
     def project(self, points_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Projects base-frame points [N, 3] to pixels [N, 2] (u, v) and depths [N] (m)."""
@@ -94,41 +96,6 @@ def make_camera(width: int = D435_WIDTH, height: int = D435_HEIGHT,
 # --------------------------------------------------------------------------- SE(3) (numpy)
 
 
-def pose(rotation: np.ndarray, translation) -> np.ndarray:
-    """rotation [3, 3], translation [3] -> [4, 4]."""
-    out = np.eye(4)
-    out[:3, :3] = rotation
-    out[:3, 3] = translation
-    return out
-
-
-def rigid_inverse(transform: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms [..., 4, 4]."""
-    rot = np.swapaxes(transform[..., :3, :3], -1, -2)
-    out = np.zeros_like(transform)
-    out[..., :3, :3] = rot
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rot, transform[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """transform [4, 4] on points [N, 3] -> [N, 3]."""
-    return points @ transform[:3, :3].T + transform[:3, 3]
-
-
-def rot_z(angle: float) -> np.ndarray:
-    """[3, 3] rotation about +z by angle (rad)."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rot_y(angle: float) -> np.ndarray:
-    """[3, 3] rotation about +y by angle (rad): +x tips toward -z for angle > 0."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
 # --------------------------------------------------------------------------- primitives
 
 # Unit templates, transformed per primitive: building trimesh objects per frame would
@@ -156,7 +123,7 @@ class Box:
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m, negative inside) of base points [N, 3] -> [N]."""
-        local = np.abs(apply(rigid_inverse(self.pose), points)) - 0.5 * np.asarray(self.size)
+        local = np.abs(apply(invert(self.pose), points)) - 0.5 * np.asarray(self.size)
         outside = np.linalg.norm(np.maximum(local, 0.0), axis=1)
         return outside + np.minimum(local.max(1), 0.0)
 

@@ -1,4 +1,4 @@
-"""The neural-SDF benchmark behind `experiments/fit_sdfs.py`.
+"""The neural-SDF benchmark, the run behind `experiments/fit_sdfs.py`.
 
     python experiments/fit_sdfs.py --category mug --num_shapes 6
 
@@ -11,22 +11,20 @@ speed-up of the vmapped fit over fitting the same K shapes one after another.
 from __future__ import annotations
 
 import dataclasses
-import os
-import platform
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
-import trimesh
 
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.evaluation.reconstruction import chamfer_and_normals, extract_meshes
-from shapegen_jax.shapes.sdf_samples import SDFSampleConfig, training_samples
+from shapegen_jax.evaluation.reconstruction import evaluate_reconstructions
+from shapegen_jax.runs.workspace import Workspace, save_config
+from shapegen_jax.shapes.sample_cache import training_samples
+from shapegen_jax.shapes.samplers import SDFSampleConfig
 from shapegen_jax.shapes.sources import ShapeRecord, resolve_shapes
-from shapegen_jax.training.fit_sdf import (SDFFitConfig, evaluate_sdf, fit_sdfs, shape_keys,
-                                           stack_samples)
-from shapegen_jax.utils.config_flags import save_json, to_dict
+from shapegen_jax.training.fit_sdf import SDFFitConfig, fit_sdfs, shape_keys, stack_samples
+from shapegen_jax.utils.config_flags import save_json
+from shapegen_jax.utils.device import device_description
 from shapegen_jax.visualization.figures import mesh_grid_figure
 
 
@@ -47,7 +45,10 @@ class FitSDFsConfig:
     eval_resolution: int = 160  # marching-cubes grid resolution for the Chamfer metric.
     eval_points: int = 50000  # surface points per mesh for Chamfer and normal consistency.
     loop_baseline: bool = True  # also fit the K shapes one by one, for the speed-up.
-    out_dir: str = "results/fit_sdfs"  # where metrics.json, config.json and the PNG go.
+    out_dir: str = ""  # where metrics.json, config.json and the PNG go; "": <workdir>/results/fit_sdfs.
+
+    def results_dir(self, workspace: Workspace) -> Path:
+        return Path(self.out_dir) if self.out_dir else workspace.results("fit_sdfs")
     checkpoint_dir: str = ""  # orbax checkpoints of the vmapped fit, resumable; "" for none.
 
     def __post_init__(self):
@@ -72,14 +73,6 @@ QUICK = {
 }
 
 
-def device_description() -> str:
-    """What ran the benchmark, e.g. 'cpu (2 cores, x86_64)' or 'NVIDIA H100 ...'."""
-    device = jax.devices()[0]
-    if device.platform == "cpu":
-        return f"cpu ({os.cpu_count()} cores, {platform.machine()})"
-    return f"{device.platform}: {device.device_kind}"
-
-
 def load_records(config: FitSDFsConfig) -> list[ShapeRecord]:
     return resolve_shapes(config.category, config.num_shapes, first_seed=config.first_seed,
                           mesh_dir=config.mesh_dir, up_axis=config.up_axis,
@@ -87,11 +80,12 @@ def load_records(config: FitSDFsConfig) -> list[ShapeRecord]:
                           metric_size=config.metric_size or None)
 
 
-def run_fit_sdfs(config: FitSDFsConfig, progress: bool = True) -> dict:
+def run(config: FitSDFsConfig, workspace: Workspace = Workspace(), progress: bool = True
+        ) -> dict:
     """Runs the benchmark; writes metrics.json, config.json and a PNG into out_dir."""
-    out_dir = Path(config.out_dir)
+    out_dir = config.results_dir(workspace)
     out_dir.mkdir(parents=True, exist_ok=True)
-    save_json(to_dict(config), out_dir / "config.json")
+    save_config(config, workspace, out_dir)
     records = load_records(config)
     names = [r.name for r in records]
 
@@ -109,7 +103,10 @@ def run_fit_sdfs(config: FitSDFsConfig, progress: bool = True) -> dict:
             fit_sdfs(single, keys[k:k + 1], config.fit, progress=False)
         loop_seconds = time.perf_counter() - began
 
-    per_shape = evaluate_shapes(config, records, result.params)
+    held_out = [training_samples(r.mesh_unit, config.samples, held_out=True) for r in records]
+    per_shape = evaluate_reconstructions(config.fit.model, result.params, records, held_out,
+                                         config.eval_resolution, config.eval_points,
+                                         config.seed)
     meshes = per_shape.pop("meshes")
     figure = mesh_grid_figure([[r.mesh for r in records], meshes],
                               ["ground truth", "neural SDF"], names,
@@ -132,32 +129,3 @@ def run_fit_sdfs(config: FitSDFsConfig, progress: bool = True) -> dict:
     }
     save_json(metrics, out_dir / "metrics.json")
     return metrics
-
-
-def evaluate_shapes(config: FitSDFsConfig, records: list[ShapeRecord], params) -> dict:
-    """Per-shape metrics at real size (mm) and the reconstructed meshes (metres)."""
-    unit_meshes = extract_meshes(config.fit.model, params,
-                                 resolution=config.eval_resolution)
-    held_out = [training_samples(r.mesh_unit, config.samples, held_out=True) for r in records]
-    counts = min(len(h.points) for h in held_out)
-    held_points = np.stack([h.points[:counts] for h in held_out])
-    predicted = evaluate_sdf(config.fit.model, params, held_points)
-    chamfers, consistencies, maes, meshes = [], [], [], []
-    for k, record in enumerate(records):
-        scale = record.normalization.scale  # unit-cube units per metre
-        maes.append(float(np.mean(np.abs(predicted[k] - held_out[k].sdf[:counts])) / scale * 1e3))
-        unit = unit_meshes[k]
-        if unit is None:
-            chamfers.append(float("inf"))
-            consistencies.append(0.0)
-            meshes.append(None)
-            continue
-        metric = trimesh.Trimesh(record.normalization.to_metric(unit.vertices), unit.faces,
-                                 process=False)
-        chamfer, consistency = chamfer_and_normals(metric, record.mesh, config.eval_points,
-                                                   seed=config.seed)
-        chamfers.append(chamfer * 1e3)
-        consistencies.append(consistency)
-        meshes.append(metric)
-    return {"chamfer_l1_mm": chamfers, "normal_consistency": consistencies,
-            "sdf_mae_mm": maes, "meshes": meshes}

@@ -17,17 +17,20 @@ import os
 import resource
 import shutil
 import time
+from pathlib import Path
 
-import jax
 import numpy as np
 
 from shapegen_jax.generation import sampling
-from shapegen_jax.generation.observation import ObjectRenderer
-from shapegen_jax.generation.pipeline import (GenerateConfig, SourceFrames, choose_object,
-                                              composite_chunks, generate_episodes,
-                                              plan_episode, resolve_shapes, substitutions)
+from shapegen_jax.generation.episodes import generate_episodes
+from shapegen_jax.generation.observation import ObjectRenderer, SourceFrames, composite_chunks
+from shapegen_jax.generation.planning import plan_episode
+from shapegen_jax.generation.substitution import choose_object, resolve_shapes, substitutions
 from shapegen_jax.generation.writer import EpisodeWriter
-from shapegen_jax.utils.config_flags import save_json, to_dict
+from shapegen_jax.runs.generate import GenerateConfig, substitution_inputs
+from shapegen_jax.runs.workspace import Workspace, save_config
+from shapegen_jax.utils.config_flags import save_json
+from shapegen_jax.utils.device import device_description
 
 DEMO_FRAMES = 300  # seconds_per_demo is quoted for a demo of this many frames
 
@@ -39,7 +42,10 @@ class BenchGenerateConfig:
     generate: GenerateConfig = GenerateConfig()
     num_episodes: int = 6  # episodes timed (library shapes x scales, cycled).
     coverage_frames: int = 4  # composited frames on which the samplers are compared.
-    out_dir: str = "results/bench_generate"  # metrics.json, config.json and the scratch zarr.
+    out_dir: str = ""  # metrics.json, config.json and the scratch zarr; "": <workdir>/results/bench_generate.
+
+    def results_dir(self, workspace: Workspace) -> Path:
+        return Path(self.out_dir) if self.out_dir else workspace.results("bench_generate")
     keep_zarr: bool = False  # keep the generated zarr (else it is deleted after the run).
 
 
@@ -61,11 +67,6 @@ def _rss_mb() -> float:
     except OSError:
         pass
     return 0.0
-
-
-def device_description() -> str:
-    devices = jax.devices()
-    return f"{devices[0].platform} x{len(devices)} ({os.cpu_count()} CPU cores)"
 
 
 def compare_samplers(demo, plugged, object_name, index, config: GenerateConfig,
@@ -95,21 +96,15 @@ def compare_samplers(demo, plugged, object_name, index, config: GenerateConfig,
     return out
 
 
-def run_bench_generate(config: BenchGenerateConfig, quick: bool = False,
-                       progress: bool = True) -> dict:
-    from shapegen_jax.demo import load_demo
-    from shapegen_jax.generation import builtin
-    from shapegen_jax.library import ShapeLibrary
-
+def run(config: BenchGenerateConfig, workspace: Workspace = Workspace(),
+        progress: bool = True) -> dict:
+    """Plugs S_a fresh, generates the timed episodes, writes metrics.json and config.json.
+    Returns the metrics."""
     gen = config.generate
-    out_dir = os.path.abspath(config.out_dir)
+    out_dir = os.path.abspath(config.results_dir(workspace))
     os.makedirs(out_dir, exist_ok=True)
-    save_json(to_dict(config), os.path.join(out_dir, "config.json"))
-    demo_dir = builtin.demo_dir(gen, quick=quick, progress=progress)
-    demo = load_demo(demo_dir)
-    categories = sorted({o.category for o in demo.annotation.objects.values() if o.functionals})
-    library = ShapeLibrary.load(builtin.library_dir(gen, categories, quick=quick,
-                                                    progress=progress))
+    save_config(config, workspace, Path(out_dir))
+    demo, _, library = substitution_inputs(gen, workspace, progress)
     object_name = choose_object(demo, library.category, gen.object)
     indices = resolve_shapes(library, gen.shapes, gen.include_template)
     began = time.perf_counter()

@@ -24,10 +24,11 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from shapegen_jax.geometry import transforms as T
 from shapegen_jax.errors import ConfigError, ShapeGenError
 from shapegen_jax.geometry import se3
 from shapegen_jax.shapes.procedural import ProceduralShape
-from shapegen_jax.demo.synthetic import world as W
+from shapegen_jax.world import scene as W
 
 TASKS = ("hang_mug", "hang_mug_hard", "serve_kettle", "pour_water")
 TASK_CATEGORY = {"hang_mug": "mug", "hang_mug_hard": "mug", "serve_kettle": "kettle",
@@ -35,7 +36,7 @@ TASK_CATEGORY = {"hang_mug": "mug", "hang_mug_hard": "mug", "serve_kettle": "ket
 STATIC_MUG = "static_mug"           # the pour target's object name
 
 UP = np.array([0.0, 0.0, 1.0])
-HOME = W.pose(np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]),
+HOME = T.pose(np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]),
               [0.40, 0.0, 0.38])     # above the workspace, pointing down
 RIM_GRASP_DEPTH = 0.015             # TCP below the rim top (pads straddle the wall)
 FINGER_CLEARANCE = 0.012            # open fingers this far from the surface on each side
@@ -108,7 +109,7 @@ class _Path:
              pivot: np.ndarray | None = None) -> None:
         """Moves to target [4, 4] in `frames` frames (scaled); pivot [3] in the EE frame
         is the point whose path is straight (default the TCP)."""
-        shift = W.pose(np.eye(3), np.zeros(3) if pivot is None else pivot)
+        shift = T.pose(np.eye(3), np.zeros(3) if pivot is None else pivot)
         start = self.poses[-1] @ shift
         end = np.asarray(target, float) @ shift
         # Long moves get more frames: min-jerk peaks at 1.875x the mean speed, and the
@@ -119,7 +120,7 @@ class _Path:
                 int(np.ceil(self.time_scale * 1.875 * reach / MAX_STEP)))
         weights = min_jerk(np.arange(1, n + 1) / n)
         moved = _interpolate(start, end, weights)
-        moved = _orthonormalise(moved) @ W.rigid_inverse(shift)
+        moved = _orthonormalise(moved) @ T.invert(shift)
         moved[-1] = target
         w0 = self.widths[-1]
         w1 = w0 if width is None else float(width)
@@ -198,7 +199,7 @@ def close_fingers(shape: ProceduralShape, grasp: np.ndarray, open_width: float,
     for side in (1.0, -1.0):
         pads_ee = np.stack([grid[:, 0], np.full(len(grid), side * 0.5 * open_width),
                             grid[:, 1]], 1)
-        travel[side] = _line_contact(shape, W.apply(grasp, pads_ee), -side * y_axis,
+        travel[side] = _line_contact(shape, T.apply(grasp, pads_ee), -side * y_axis,
                                      0.5 * open_width)
     centre = 0.5 * (travel[-1.0] - travel[1.0])
     out = _translate(grasp, centre * y_axis)
@@ -213,7 +214,7 @@ def mug_rim_grasp(shape: ProceduralShape) -> tuple[np.ndarray, float, float]:
     rot = np.stack([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], 1)
     wall = float(shape.metadata["wall_thickness"])
     open_width = min(W.MAX_WIDTH, wall + 2.0 * FINGER_CLEARANCE)
-    grasp = W.pose(rot, top - np.array([0.0, 0.0, RIM_GRASP_DEPTH]))
+    grasp = T.pose(rot, top - np.array([0.0, 0.0, RIM_GRASP_DEPTH]))
     grasp, closed = close_fingers(shape, grasp, open_width)
     return grasp, open_width, closed
 
@@ -233,7 +234,7 @@ def kettle_handle_grasp(shape: ProceduralShape) -> tuple[np.ndarray, float, floa
     tcp = centre + approach * (semi + 0.003 - W.FINGER_TIP_REACH)
     open_width = min(W.MAX_WIDTH, float(shape.params["handle_width"]) * 2.0
                      + 2.0 * FINGER_CLEARANCE)
-    grasp, closed = close_fingers(shape, W.pose(rot, tcp), open_width)
+    grasp, closed = close_fingers(shape, T.pose(rot, tcp), open_width)
     return grasp, open_width, closed
 
 
@@ -275,12 +276,12 @@ def hang_pose(shape: ProceduralShape, rack: W.Rack) -> np.ndarray:
     z /= np.linalg.norm(z)
     rot = np.stack([np.cross(y, z), y, z], 1)
     point = rack.peg_root + HANG_DISTANCE * d
-    return W.pose(rot, point - rot @ peg_crossing(shape, rack))
+    return T.pose(rot, point - rot @ peg_crossing(shape, rack))
 
 
 def standing_pose(x: float, y: float, yaw: float, height: float = 0.0) -> np.ndarray:
     """An object standing upright on a surface at height, canonical -> base [4, 4]."""
-    return W.pose(W.rot_z(yaw), [x, y, height])
+    return T.pose(T.rot_z(yaw), [x, y, height])
 
 
 # --------------------------------------------------------------------------- layouts
@@ -308,7 +309,7 @@ def _finish(task, layout, shapes, gripped, path: _Path, grasp, start_poses,
     num = len(actions)
     detach = num if detach is None else detach
     poses = {name: np.broadcast_to(p, (num, 4, 4)).copy() for name, p in start_poses.items()}
-    carried = actions @ W.rigid_inverse(grasp)
+    carried = actions @ T.invert(grasp)
     poses[gripped][attach:detach] = carried[attach:detach]
     if detach < num:
         # The EE holds still while the fingers open, so the object stays where it was let go.
@@ -416,14 +417,14 @@ def expert_pour(kettle: ProceduralShape, mug: ProceduralShape, rng: np.random.Ge
     grasp, open_width, closed = kettle_handle_grasp(kettle)
 
     orifice = np.asarray(kettle.metadata["spout_orifice_center"], float)
-    rim = W.apply(mug_pose, np.asarray(mug.metadata["rim_center"], float)[None])[0]
-    pour_rot = W.rot_z(yaw) @ W.rot_y(pour_tilt(kettle))
-    pour = W.pose(pour_rot, rim + POUR_HEIGHT * UP - pour_rot @ orifice)
+    rim = T.apply(mug_pose, np.asarray(mug.metadata["rim_center"], float)[None])[0]
+    pour_rot = T.rot_z(yaw) @ T.rot_y(pour_tilt(kettle))
+    pour = T.pose(pour_rot, rim + POUR_HEIGHT * UP - pour_rot @ orifice)
     # Untilted, the whole kettle must clear the mug: the orifice rides high enough that
     # the base is above the rim.
     above = max(0.08, orifice[2] + 0.03)
-    prepour = W.pose(W.rot_z(yaw), rim + above * UP - W.rot_z(yaw) @ orifice)
-    pivot = W.rigid_inverse(grasp)[:3, :3] @ orifice + W.rigid_inverse(grasp)[:3, 3]
+    prepour = T.pose(T.rot_z(yaw), rim + above * UP - T.rot_z(yaw) @ orifice)
+    pivot = T.invert(grasp)[:3, :3] @ orifice + T.invert(grasp)[:3, 3]
 
     path = _Path(HOME, W.MAX_WIDTH, time_scale)
     attach = _grasp_and_lift(path, start, grasp, open_width, closed)

@@ -44,7 +44,8 @@ import dataclasses
 
 import numpy as np
 
-from shapegen_jax.demo.synthetic import world as W
+from shapegen_jax.geometry import transforms as T
+from shapegen_jax.world import scene as W
 
 REASONS = ("not_grasped", "dropped", "collision", "not_hung", "unstable", "missed_mug")
 
@@ -80,16 +81,6 @@ def fail(reason: str, frame: int, **details) -> Check:
 def passed(**details) -> Check:
     """A passed Check."""
     return Check(True, None, None, details)
-
-
-def transform_frames(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """poses [F, 4, 4] on points [N, 3] (same points every frame) -> [F, N, 3]."""
-    return points @ np.swapaxes(poses[:, :3, :3], 1, 2) + poses[:, None, :3, 3]
-
-
-def transform_each(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """poses [F, 4, 4] on points [F, N, 3] (each frame its own) -> [F, N, 3]."""
-    return points @ np.swapaxes(poses[:, :3, :3], 1, 2) + poses[:, None, :3, 3]
 
 
 def tilt_deg(poses: np.ndarray) -> np.ndarray:
@@ -162,8 +153,8 @@ def grasp_contact(obj, obj_pose: np.ndarray, ee_pose: np.ndarray,
     ys = np.linspace(-half, half, max(3, int(np.ceil(2.0 * half / LINE_STEP)) + 1))
     grid = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1)          # [nx, S, nz, 3]
     grid = np.moveaxis(grid, 1, 2).reshape(-1, len(ys), 3)                # [K, S, 3]
-    ee_in_obj = W.rigid_inverse(obj_pose) @ ee_pose
-    values = obj.sdf(W.apply(ee_in_obj, grid.reshape(-1, 3))).reshape(grid.shape[:2])
+    ee_in_obj = T.invert(obj_pose) @ ee_pose
+    values = obj.sdf(T.apply(ee_in_obj, grid.reshape(-1, 3))).reshape(grid.shape[:2])
     inside = values < 0.0
     start_depth = float(max(0.0, -min(values[:, 0].min(), values[:, -1].min())))
     hit = inside.any(1)
@@ -220,7 +211,7 @@ def holding_extent(patch: tuple[float, float], torque_ee: np.ndarray | None) -> 
 def weight_torque(obj, obj_pose: np.ndarray, ee_pose: np.ndarray) -> np.ndarray:
     """Direction-carrying torque of the object's weight about the TCP, in the EE frame
     [3] (per unit mass and g; m): (centre of mass - TCP) x down."""
-    com = W.apply(obj_pose, np.asarray(obj.center_of_mass, float)[None])[0]
+    com = T.apply(obj_pose, np.asarray(obj.center_of_mass, float)[None])[0]
     torque_b = np.cross(com - ee_pose[:3, 3], np.array([0.0, 0.0, -1.0]))
     return ee_pose[:3, :3].T @ torque_b
 
@@ -264,7 +255,7 @@ def finger_points(ee_poses: np.ndarray, widths: np.ndarray) -> np.ndarray:
         centre = np.zeros((len(widths), 1, 3))
         centre[:, 0, 1] = side * (0.5 * np.asarray(widths) + 0.5 * W.FINGER_THICKNESS)
         centre[:, 0, 2] = z_centre
-        out.append(transform_each(ee_poses, local[None] + centre))
+        out.append(T.apply_frames(ee_poses, local[None] + centre))
     return np.concatenate(out, 1)
 
 
@@ -276,7 +267,7 @@ def finger_penetration(obj, obj_pose: np.ndarray, ee_poses: np.ndarray,
     if not len(ee_poses):
         return np.zeros(0)
     points = finger_points(ee_poses, widths)                         # [F, P, 3]
-    local = transform_frames(np.broadcast_to(W.rigid_inverse(obj_pose), (1, 4, 4)),
+    local = T.apply_frames(np.broadcast_to(T.invert(obj_pose), (1, 4, 4)),
                              points.reshape(-1, 3)).reshape(points.shape)
     return np.maximum(-_sdf_frames(obj, local), 0.0)
 
@@ -306,7 +297,7 @@ def _box_edges(box: W.Box, spacing: float = 2.0e-3) -> np.ndarray:
                 n = max(2, int(np.ceil(np.linalg.norm(corners[b] - corners[a]) / spacing)) + 1)
                 points.append(corners[a] + np.linspace(0, 1, n)[:, None]
                               * (corners[b] - corners[a]))
-    return W.apply(box.pose, np.concatenate(points))
+    return T.apply(box.pose, np.concatenate(points))
 
 
 def _cylinder_axis(cyl: W.Cylinder, spacing: float = 2.0e-3) -> np.ndarray:
@@ -357,7 +348,7 @@ def clearances(obj, poses: np.ndarray, layout: W.Layout,
     frames, copy = _changed_frames(poses)
     moving = poses[frames]                                            # [F, 4, 4]
     samples = obj.samples
-    world_pts = transform_frames(moving, samples)                     # [F, N, 3]
+    world_pts = T.apply_frames(moving, samples)                     # [F, N, 3]
     centres = moving[:, :3, :3] @ obj.centre + moving[:, :3, 3]            # [F, 3]
     out = {}
     for name, prims in layout.props().items():
@@ -373,10 +364,10 @@ def clearances(obj, poses: np.ndarray, layout: W.Layout,
                     int(near.sum()), -1).min(1)
             best = np.minimum(best, values)
         out[name] = best
-    to_local = W.rigid_inverse(moving)
+    to_local = T.invert(moving)
     # Thin prop features against the object's exact SDF.
     for name, (points, radius) in prop_features(layout).items():
-        local = transform_frames(to_local, points)                    # [F, K, 3]
+        local = T.apply_frames(to_local, points)                    # [F, K, 3]
         flat = local.reshape(-1, 3)
         values = np.linalg.norm(flat - obj.centre, axis=1) - obj.radius
         near = values < radius.max() + 0.01
@@ -386,13 +377,13 @@ def clearances(obj, poses: np.ndarray, layout: W.Layout,
         out[name] = np.minimum(out[name], values.min(1))
     for name, (other, pose) in (static or {}).items():
         # Bounding spheres apart by 1 cm or more: their gap bounds the clearance.
-        other_centre = W.apply(pose, other.centre[None])[0]
+        other_centre = T.apply(pose, other.centre[None])[0]
         values = np.linalg.norm(centres - other_centre, axis=1) - obj.radius - other.radius
         near = np.nonzero(values < 0.01)[0]
         if len(near):
             # Object samples in the static object's frame, and its samples in ours.
-            mine = W.apply(W.rigid_inverse(pose), world_pts[near].reshape(-1, 3))
-            theirs = transform_frames(to_local[near], W.apply(pose, other.samples))
+            mine = T.apply(T.invert(pose), world_pts[near].reshape(-1, 3))
+            theirs = T.apply_frames(to_local[near], T.apply(pose, other.samples))
             values[near] = np.minimum(_sdf_frames(other, mine.reshape(len(near), -1, 3)),
                                       _sdf_frames(obj, theirs))
         out[name] = values
@@ -455,7 +446,7 @@ def check_hung(obj, pose: np.ndarray | None, rack: W.Rack, frame: int) -> Check:
     and crosses it within [0, peg_length] of the root. pose None: never released."""
     if pose is None:
         return fail("not_hung", frame, message="the mug is never released")
-    loop = W.apply(pose, obj.handle_loop)
+    loop = T.apply(pose, obj.handle_loop)
     link = linking_number(loop, rack.peg_root, rack.peg_direction)
     s = thread_parameter(loop, rack.peg_root, rack.peg_direction)
     info = {"linking_number": link, "thread_along_peg_mm": 1e3 * s,
@@ -480,9 +471,9 @@ def check_stable(obj, pose: np.ndarray | None, block: W.Block, frame: int) -> Ch
     MAX_TILT_DEG. pose None: never released."""
     if pose is None:
         return fail("unstable", frame, message="the kettle is never released")
-    points = W.apply(pose, obj.samples)
+    points = T.apply(pose, obj.samples)
     gap = float(points[:, 2].min() - block.top_height)
-    com = W.apply(pose, obj.center_of_mass[None])[0]
+    com = T.apply(pose, obj.center_of_mass[None])[0]
     inside = bool(block.top_contains(com[None, :2])[0])
     tilt = float(tilt_deg(pose))
     info = {"base_gap_mm": 1e3 * gap, "com_inside_top": inside, "tilt_deg": tilt,
@@ -502,7 +493,7 @@ def check_stable(obj, pose: np.ndarray | None, block: W.Block, frame: int) -> Ch
 def check_resting_on_table(obj, pose: np.ndarray, frame: int) -> Check:
     """pour_water never lets go; a release is a drop unless the kettle stands on the
     table (lowest point within REST_GAP of z = 0, tilt <= MAX_TILT_DEG)."""
-    gap = float(W.apply(pose, obj.samples)[:, 2].min())
+    gap = float(T.apply(pose, obj.samples)[:, 2].min())
     tilt = float(tilt_deg(pose))
     info = {"released_gap_mm": 1e3 * gap, "released_tilt_deg": tilt}
     if abs(gap) > REST_GAP or tilt > MAX_TILT_DEG:
@@ -527,8 +518,8 @@ def check_pour(obj, poses: np.ndarray, first: int, mug, mug_pose: np.ndarray,
     frame = last - 1 if frame is None else frame
     tilts = tilt_deg(poses[first:last])
     deepest = first + int(np.argmax(tilts))
-    orifice = W.apply(poses[deepest], obj.spout_orifice_center[None])[0]
-    rim = W.apply(mug_pose, mug.rim_center[None])[0]
+    orifice = T.apply(poses[deepest], obj.spout_orifice_center[None])[0]
+    rim = T.apply(mug_pose, mug.rim_center[None])[0]
     offset = float(np.linalg.norm(orifice[:2] - rim[:2]))
     water = poses[deepest][:3, :3] @ obj.spout_orifice_normal
     info = {"deepest_frame": deepest, "deepest_tilt_deg": float(tilts.max()),

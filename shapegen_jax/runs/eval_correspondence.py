@@ -1,4 +1,4 @@
-"""The correspondence benchmark behind `experiments/eval_correspondence.py`.
+"""The correspondence benchmark, the run behind `experiments/eval_correspondence.py`.
 
     python experiments/eval_correspondence.py --categories mug,kettle
 
@@ -51,37 +51,31 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from shapegen_jax.correspondence.baselines import (CPDConfig, FPFHConfig,  # noqa: E402
+from shapegen_jax.correspondence.baselines import (CPDConfig, FPFHConfig,
                                                    PreparedShape, cpd, fpfh_nn,
                                                    library_refiner, map_in_blocks,
                                                    uniform_scaling)
-from shapegen_jax.errors import ConfigError  # noqa: E402
-from shapegen_jax.library import curation  # noqa: E402
-from shapegen_jax.library.library import (LibraryConfig, PluggedShape,  # noqa: E402
+from shapegen_jax.errors import ConfigError
+from shapegen_jax.library.library import (LibraryConfig, PluggedShape,
                                           ShapeLibrary)
-from shapegen_jax.shapes import procedural  # noqa: E402
-from shapegen_jax.shapes.sdf_samples import training_samples  # noqa: E402
-from shapegen_jax.shapes.sources import (ShapeRecord, from_path,  # noqa: E402
+from shapegen_jax.shapes import procedural
+from shapegen_jax.shapes.sample_cache import training_samples
+from shapegen_jax.shapes.sources import (ShapeRecord, from_path,
                                          matching_seeds, procedural_records, resolve_shapes)
-from shapegen_jax.training.fit_warp import near_surface  # noqa: E402
-from shapegen_jax.utils.config_flags import save_json, to_dict  # noqa: E402
-from shapegen_jax.visualization.figures import save_figure, set_equal_axes  # noqa: E402
+from shapegen_jax.training.fit_warp import near_surface
+from shapegen_jax.utils.config_flags import save_json
+from shapegen_jax.correspondence.figures import keypoint_figure
+from shapegen_jax.correspondence.metrics import (REFERENCE_SIZE, PairResult,
+                                                 balanced_accuracy, bbox_diagonal,
+                                                 pair_ground_truth, part_correct,
+                                                 per_keypoint, point_errors, summarize)
+from shapegen_jax.runs import train_library
+from shapegen_jax.runs.workspace import Workspace, save_config
 
 METHODS = ("shapegen", "shapegen_norefine", "uniform_scaling", "cpd", "fpfh_nn")
 PAPER_METHOD = "shapegen_paper"
-# Errors are also reported as if S_j were this large (its largest extent), metres.
-REFERENCE_SIZE = 0.10
-SUMMARY_KEYS = ("kp_err_mm_mean", "kp_err_mm_median", "kp_err_pct_mean", "kp_err_mm_10cm_mean",
-                "dense_err_mm_mean", "dense_err_pct_mean", "dense_err_mm_10cm_mean",
-                "part_correct_rate", "dense_part_correct_rate", "seconds", "seconds_plug",
-                "num_pairs")
-
 
 @dataclasses.dataclass(frozen=True)
 class PaperWarpConfig:
@@ -119,10 +113,10 @@ class CorrespondenceConfig:
     paper: PaperWarpConfig = PaperWarpConfig()
     figure_points: int = 3000  # grey surface samples of each shape in the figure.
     seed: int = 0  # run seed: network inits, batches, point samples.
-    out_dir: str = ""  # metrics.json, config.json, figure; "": results/correspondence.
+    out_dir: str = ""  # metrics.json, config.json, figure; "": <workdir>/results/correspondence.
 
-    def results_dir(self) -> Path:
-        return Path(self.out_dir or "results/correspondence")
+    def results_dir(self, workspace: Workspace) -> Path:
+        return Path(self.out_dir) if self.out_dir else workspace.results("correspondence")
 
     def where_of(self, category: str) -> str:
         """The params filter of `category`'s procedural shapes ("" for none)."""
@@ -144,7 +138,7 @@ class CorrespondenceConfig:
 # --quick: tiny settings for tests and smoke checks (explicit flags still win). Sources
 # come from TEST_SEEDS: held-out seeds are for the benchmark only.
 QUICK = {
-    **{k: v for k, v in curation.QUICK.items() if k.startswith("library.")},
+    **{k: v for k, v in train_library.QUICK.items() if k.startswith("library.")},
     "num_library_shapes": 1,
     "num_sources": 1,
     "source_first_seed": procedural.TEST_SEEDS.start,
@@ -159,45 +153,6 @@ QUICK = {
     "paper.batch_size": 1024,
     "figure_points": 800,
 }
-
-
-# ----------------------------------------------------------------------------- metrics
-
-
-def point_errors(predicted: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """Euclidean errors [N] (units of the inputs) of predicted [N, 3] vs truth [N, 3]."""
-    predicted, truth = np.asarray(predicted, np.float64), np.asarray(truth, np.float64)
-    if predicted.shape != truth.shape:
-        raise ConfigError(f"point_errors: shapes differ, {predicted.shape} vs {truth.shape}")
-    return np.linalg.norm(predicted - truth, axis=-1)
-
-
-def part_correct(predicted_parts: np.ndarray, truth_parts: np.ndarray) -> np.ndarray:
-    """Whether each point landed on its GT part: [N] bool."""
-    return np.asarray(predicted_parts) == np.asarray(truth_parts)
-
-
-def balanced_accuracy(predicted: np.ndarray, truth: np.ndarray,
-                      labels: Sequence[int] | None = None) -> tuple[float, dict[int, float]]:
-    """Mean over labels of the share of a label's points predicted as that label.
-
-    predicted, truth: [N] int. labels: the labels to average over; None: those in truth
-    (a label with no true point has no accuracy and is skipped).
-    Returns (balanced accuracy, {label: accuracy}).
-    """
-    predicted, truth = np.asarray(predicted), np.asarray(truth)
-    labels = sorted(set(truth.tolist())) if labels is None else list(labels)
-    per_label = {int(k): float(np.mean(predicted[truth == k] == k))
-                 for k in labels if np.any(truth == k)}
-    if not per_label:
-        raise ConfigError("balanced_accuracy: no point carries any of the labels")
-    return float(np.mean(list(per_label.values()))), per_label
-
-
-def bbox_diagonal(record: ShapeRecord) -> float:
-    """Length of the bounding-box diagonal of a shape, metres."""
-    return float(np.linalg.norm(np.asarray(record.mesh.extents)))
-
 
 # ----------------------------------------------------------------------------- methods
 
@@ -275,43 +230,6 @@ def _build_library(records: Sequence[ShapeRecord], config: LibraryConfig, catego
 
 # ----------------------------------------------------------------------------- procedural
 
-
-@dataclasses.dataclass
-class PairResult:
-    """One method on one pair (S_a, S_j).
-
-    Attributes:
-      kp_err: [K] keypoint errors, metres. dense_err: [D] dense errors, metres.
-      kp_part_ok, dense_part_ok: [K], [D] bool. diag, size: S_j's bbox diagonal and
-      largest extent, metres. seconds: wall time of the mapping.
-    """
-
-    category: str
-    source: str
-    target: str
-    method: str
-    kp_err: np.ndarray
-    dense_err: np.ndarray
-    kp_part_ok: np.ndarray
-    dense_part_ok: np.ndarray
-    diag: float
-    size: float
-    seconds: float
-
-
-def pair_ground_truth(shape_a: procedural.ProceduralShape, shape_b: procedural.ProceduralShape,
-                      num_dense: int, seed: int) -> dict:
-    """Queries on S_a and their GT partners on S_b: on-surface keypoints first, then
-    `num_dense` parametric points. Returns {names [K], queries [K + D, 3],
-    truth [K + D, 3]} in metres."""
-    names = [k for k in shape_a.on_surface_keypoints if k in shape_b.on_surface_keypoints]
-    points_a, points_b, _, _ = procedural.sample_corresponding_points(
-        shape_a, shape_b, num_dense, seed=seed)
-    queries = np.concatenate([np.stack([shape_a.keypoints[k] for k in names]), points_a])
-    truth = np.concatenate([np.stack([shape_b.keypoints[k] for k in names]), points_b])
-    return {"names": names, "queries": queries, "truth": truth}
-
-
 def evaluate_category(category: str, config: CorrespondenceConfig, progress: bool = True,
                       ) -> tuple[list[PairResult], dict, dict]:
     """Builds the category's library, plugs each source and scores every method on every
@@ -385,47 +303,6 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
                       flush=True)
     info["keypoint_names"] = keypoint_names
     return results, info, figure
-
-
-def summarize(results: Sequence[PairResult], plug_seconds: float = 0.0) -> dict:
-    """Means over pairs and points of one method's results (one or more categories).
-
-    plug_seconds: time spent plugging the sources (shapegen variants), added to the
-    mapping time in "seconds". No results: every value is None."""
-    if not results:
-        return dict.fromkeys(SUMMARY_KEYS)
-    kp = np.concatenate([r.kp_err for r in results])
-    kp_pct = np.concatenate([100.0 * r.kp_err / r.diag for r in results])
-    kp_10cm = np.concatenate([r.kp_err * REFERENCE_SIZE / r.size for r in results])
-    dense = np.concatenate([r.dense_err for r in results])
-    dense_pct = np.concatenate([100.0 * r.dense_err / r.diag for r in results])
-    return {
-        "kp_err_mm_mean": 1000.0 * float(kp.mean()),
-        "kp_err_mm_median": 1000.0 * float(np.median(kp)),
-        "kp_err_pct_mean": float(kp_pct.mean()),
-        "kp_err_mm_10cm_mean": 1000.0 * float(kp_10cm.mean()),
-        "dense_err_mm_mean": 1000.0 * float(dense.mean()),
-        "dense_err_pct_mean": float(dense_pct.mean()),
-        "dense_err_mm_10cm_mean": 1000.0 * float(np.concatenate(
-            [r.dense_err * REFERENCE_SIZE / r.size for r in results]).mean()),
-        "part_correct_rate": float(np.concatenate([r.kp_part_ok for r in results]).mean()),
-        "dense_part_correct_rate": float(np.concatenate([r.dense_part_ok
-                                                         for r in results]).mean()),
-        "seconds": float(sum(r.seconds for r in results)) + plug_seconds,
-        "seconds_plug": plug_seconds,
-        "num_pairs": len(results),
-    }
-
-
-def per_keypoint(results: Sequence[PairResult], names: Sequence[str]) -> dict:
-    """Mean keypoint error per keypoint name: {name: {mm, pct, part_correct_rate}}."""
-    errors = np.stack([r.kp_err for r in results])  # [pairs, K]
-    pct = np.stack([100.0 * r.kp_err / r.diag for r in results])
-    ok = np.stack([r.kp_part_ok for r in results])
-    return {name: {"mm": 1000.0 * float(errors[:, k].mean()), "pct": float(pct[:, k].mean()),
-                   "part_correct_rate": float(ok[:, k].mean())}
-            for k, name in enumerate(names)}
-
 
 # ----------------------------------------------------------------------------- real kettles
 
@@ -511,90 +388,6 @@ def kettle_part_transfer(config: CorrespondenceConfig, progress: bool = True) ->
     return {"methods": out, "library": info, "figure": transfer_figure,
             "shapes": prepared}
 
-
-# ----------------------------------------------------------------------------- figure
-
-_GREY = (0.72, 0.72, 0.72)
-
-
-def _scatter_panel(ax, surface: np.ndarray, points: np.ndarray | None, colors, title: str,
-                   view=(20, -60), marker_size: float = 55.0, surface_colors=None) -> None:
-    ax.view_init(*view)
-    ax.scatter(surface[:, 0], surface[:, 1], surface[:, 2],
-               c=[_GREY] if surface_colors is None else surface_colors, s=1.5,
-               alpha=0.5 if surface_colors is None else 0.8, depthshade=False, linewidths=0)
-    if points is not None:
-        ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=colors, s=marker_size,
-                   depthshade=False, edgecolors="black", linewidths=0.5)
-    set_equal_axes(ax, surface)
-    ax.set_title(title, fontsize=8)
-
-
-def _legend_panel(ax, names: Sequence[str], colors) -> None:
-    handles = [plt.Line2D([], [], marker="o", linestyle="", markersize=6, color=c,
-                          markeredgecolor="black", markeredgewidth=0.5) for c in colors]
-    ax.legend(handles, names, loc="center left", fontsize=6, frameon=False)
-    ax.set_axis_off()
-
-
-def keypoint_figure(rows: Sequence[dict], kettle: dict | None, num_points: int, path: Path,
-                    seed: int = 0) -> Path:
-    """The paper's Fig. "Qualitative comparison with feature-matching method" for every
-    method: per category one row, S_a with its keypoints, S_j with the GT keypoints,
-    then each method's keypoints on S_j (one colour per keypoint; S_j's surface samples
-    in light grey). With `kettle`, a last row colours the first real kettle's points,
-    mapped by each method onto the second, by their true part."""
-    methods = list(rows[0]["predicted"]) if rows else list(kettle["methods"])
-    num_cols = 3 + len(methods)  # source, GT, methods, legend
-    num_rows = len(rows) + (kettle is not None)
-    fig = plt.figure(figsize=(2.5 * num_cols, 2.7 * num_rows))
-    cmap = plt.get_cmap("tab20")
-    for i, row in enumerate(rows):
-        colors = [cmap(k % 20) for k in range(len(row["names"]))]
-        surface_a, surface_b = (
-            shape.record.normalization.to_metric(shape.surface_samples(num_points, seed)[0])
-            for shape in (row["source"], row["target"]))
-        base = i * num_cols
-        _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 1, projection="3d"),
-                       surface_a, row["keypoints_a"], colors,
-                       f"{row['category']}: source {row['source'].name}")
-        _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 2, projection="3d"),
-                       surface_b, row["truth"], colors, f"GT on {row['target'].name}")
-        for k, name in enumerate(methods):
-            err = 1000.0 * point_errors(row["predicted"][name], row["truth"]).mean()
-            _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 3 + k, projection="3d"),
-                           surface_b, row["predicted"][name], colors,
-                           f"{name} ({err:.1f} mm)")
-        _legend_panel(fig.add_subplot(num_rows, num_cols, base + num_cols), row["names"],
-                      colors)
-    if kettle is not None:
-        part_colors = np.array([(0.55, 0.55, 0.6), (0.85, 0.3, 0.2), (0.2, 0.6, 0.3),
-                                (0.2, 0.4, 0.85)] + [cmap(k)[:3] for k in range(4, 20)])
-        points, truth = kettle["figure"]["_truth"]
-        base = len(rows) * num_cols
-        shape_a, shape_b = kettle["shapes"]
-        _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 1, projection="3d"),
-                       points, None, None, f"{shape_a.name}: parts",
-                       surface_colors=part_colors[truth])
-        surface_b = shape_b.record.normalization.to_metric(
-            shape_b.surface_samples(num_points, seed)[0])
-        labels_b = shape_b.part_labels(surface_b)
-        _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 2, projection="3d"),
-                       surface_b, None, None, f"{shape_b.name}: parts",
-                       surface_colors=part_colors[labels_b])
-        for k, name in enumerate(methods):
-            predicted, _ = kettle["figure"][name]
-            acc = kettle["methods"][name]["directions"]
-            acc = next(iter(acc.values()))["balanced_acc"]
-            _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 3 + k, projection="3d"),
-                           predicted, None, None, f"{name} ({100 * acc:.0f}% bal.)",
-                           surface_colors=part_colors[truth])
-        part_names = kettle["library"]["part_names"]
-        _legend_panel(fig.add_subplot(num_rows, num_cols, base + num_cols), part_names,
-                      [tuple(c) for c in part_colors[:len(part_names)]])
-    return save_figure(fig, Path(path))
-
-
 # ----------------------------------------------------------------------------- the run
 
 
@@ -618,11 +411,12 @@ def format_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def run_correspondence(config: CorrespondenceConfig, progress: bool = True) -> dict:
+def run(config: CorrespondenceConfig, workspace: Workspace = Workspace(),
+        progress: bool = True) -> dict:
     """Runs the benchmark; writes metrics.json, config.json and correspondence.png."""
-    out_dir = config.results_dir()
+    out_dir = config.results_dir(workspace)
     out_dir.mkdir(parents=True, exist_ok=True)
-    save_json(to_dict(config), out_dir / "config.json")
+    save_config(config, workspace, out_dir)
     for category in config.categories:
         procedural.family(category)  # unknown categories fail before any work
     names = config.method_names()

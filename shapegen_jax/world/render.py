@@ -19,7 +19,8 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from shapegen_jax.demo.synthetic import world as W
+from shapegen_jax.geometry import transforms as T
+from shapegen_jax.world import scene as W
 
 # Farther hits read as no return (0), like a depth camera's range limit.
 MAX_DEPTH = 4.0
@@ -157,7 +158,7 @@ class World:
             if frame == "camera":
                 obj_pose = self.camera.T_c2b @ obj_pose
             corners = trimesh.bounds.corners(mesh.bounds)
-            casts.append((name, self._object_scene(mesh), obj_pose, W.apply(obj_pose, corners)))
+            casts.append((name, self._object_scene(mesh), obj_pose, T.apply(obj_pose, corners)))
         for name, scene, T_m2b, extent in casts:
             pixels = self._pixels_of(extent)
             if not isinstance(pixels, slice) and not len(pixels):

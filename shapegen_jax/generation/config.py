@@ -1,0 +1,25 @@
+"""The settings of the generation stages, shared by every run that generates
+(generate, bench_generate, table_runtime) and by the evaluation's fidelity meter."""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerationConfig:
+    """How episodes are generated from a demo; runs/generate.GenerateConfig adds where the
+    inputs come from and where the outputs go."""
+
+    num_points: int = 8192  # points per observation (DP3/ManiFlow N).
+    sampling: str = "voxel_fps"  # downsampling: fps (exact), voxel_fps or random.
+    oversample: float = 1.25  # voxel_fps: voxel candidates per output point before FPS.
+    workspace: tuple[float, ...] = (0.1, 0.9, -0.4, 0.4, -0.01, 0.8)  # base-frame crop x0,x1,y0,y1,z0,z1 (m).
+    foreground_threshold: float = 0.01  # depth change (m) vs the empty workspace that is foreground.
+    render_max_faces: int = 0  # decimate S_j above this many faces before ray casting; 0: never.
+    chunk_frames: int = 16  # frames composited per jitted call.
+    workers: int = 0  # processes that downsample (FPS) while the main one composites; 0: none.
+    max_frames: int = 0  # generate only the first max_frames frames; 0: all.
+    nofwa: bool = False  # ablation "w/o f.w.a.": no function-aware alignment, only scaling.
+    nogac: bool = False  # ablation "w/o g.a.c.": no gripper action correction.
+    seed: int = 0  # seeds sampling and plugging.

@@ -1,0 +1,104 @@
+"""Generation of episodes, steps 1-5 for every (shape, scale) of a plugged source object:
+substitution, planning, novel observations, and the zarr writer."""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+
+from shapegen_jax.errors import GenerationError
+from shapegen_jax.generation import sampling
+from shapegen_jax.generation.config import GenerationConfig
+from shapegen_jax.generation.observation import ObjectRenderer, SourceFrames, observe_episode
+from shapegen_jax.generation.planning import EpisodePlan, plan_episode
+from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, Substitution,
+                                                  substitutions)
+from shapegen_jax.generation.writer import EpisodeWriter
+
+
+def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
+                     config: GenerationConfig, length: int) -> dict:
+    functionals = demo.annotation.objects[substitution.object_name].functionals
+    anchor = substitution.anchor
+    return {
+        "source_demo": str(demo.root), "object": substitution.object_name,
+        "shape": substitution.shape_name, "scale": substitution.scale,
+        "scale_factor": substitution.scale_factor, "frames": length,
+        "nofwa": config.nofwa, "nogac": config.nogac,
+        "tstamps": [f.tstamp for f in functionals],
+        "modes": [f.mode for f in functionals],
+        "alignments": plan.keyframes.tolist(), "anchor_alignments": plan.anchor_keyframes.tolist(),
+        "gripper_keypoint": (None if substitution.gripper_keypoint is None
+                             else np.asarray(substitution.gripper_keypoint).tolist()),
+        "max_gripper_offset_m": float(np.linalg.norm(plan.offsets, axis=1).max()),
+        "anchor_object": None if anchor is None else anchor.object_name,
+        "anchor_shape": None if anchor is None else anchor.shape_name,
+        "anchor_scale": None if anchor is None else anchor.scale,
+        "anchor_scale_factor": None if anchor is None else anchor.scale_factor,
+        "anchor_pose_t0": None if plan.anchor_poses is None else plan.anchor_poses[0].tolist(),
+    }
+
+
+def generate_episodes(demo, plugged: PointMapper, object_name: str, indices: Sequence[int],
+                      scales: Sequence[float], writer: EpisodeWriter, config: GenerationConfig,
+                      frames: SourceFrames | None = None, progress: bool = True,
+                      anchor: AnchorSource | None = None) -> dict:
+    """Steps 1-5 for every (shape, scale). Returns timings and per-episode summaries."""
+    pool = sampling.SamplerPool(config.workers)
+    try:
+        return _generate_episodes(demo, plugged, object_name, indices, scales, writer, config,
+                                  frames, progress, pool, anchor)
+    finally:
+        pool.close()
+
+
+def _generate_episodes(demo, plugged, object_name, indices, scales, writer, config, frames,
+                       progress, pool, anchor) -> dict:
+    timings: dict = {}
+    subs = substitutions(demo, plugged, object_name, indices, scales, anchor, timings)
+    began = time.perf_counter()
+    removed = [object_name] + ([anchor.object_name] if anchor is not None else [])
+    frames = frames or SourceFrames(demo, removed, config.max_frames)
+    if not set(removed) <= frames.object_names:
+        raise GenerationError(f"the shared source frames remove {sorted(frames.object_names)}"
+                              f", but this run substitutes {removed}")
+    timings["decode"] = time.perf_counter() - began
+    renderers: dict = {}  # the anchor's meshes repeat across episodes
+
+    def renderer_of(mesh):
+        if id(mesh) not in renderers:
+            renderers[id(mesh)] = (mesh, ObjectRenderer(
+                mesh, demo.camera.intrinsics, demo.camera.width, demo.camera.height,
+                config.render_max_faces))
+        return renderers[id(mesh)][1]
+
+    episodes = []
+    start = time.perf_counter()
+    for sub in subs:
+        plan = plan_episode(demo, sub, config.nofwa, config.nogac)
+        t_plan = time.perf_counter()
+        objects = [(renderer_of(mesh), poses) for mesh, poses in plan.objects(sub)]
+        timings["plan"] = timings.get("plan", 0.0) + t_plan - start
+        timings["scene"] = timings.get("scene", 0.0) + time.perf_counter() - t_plan
+        points = observe_episode(frames, objects, plan.offsets, config, timings,
+                                 seed=config.seed, pool=pool)
+        t_write = time.perf_counter()
+        length = frames.length
+        writer.add_episode(points, plan.actions[:length], demo.gripper[:length],
+                           episode_metadata(demo, sub, plan, config, length))
+        timings["write"] = timings.get("write", 0.0) + time.perf_counter() - t_write
+        renderers.pop(id(sub.mesh), None)
+        episodes.append({"shape": sub.shape_name, "scale": sub.scale,
+                         "anchor_shape": sub.anchor.shape_name if sub.anchor else None,
+                         "seconds": time.perf_counter() - start, "frames": length,
+                         "max_gripper_offset_m": float(np.linalg.norm(plan.offsets,
+                                                                       axis=1).max())})
+        if progress:
+            extra = (f" (anchor {sub.anchor.shape_name} x{sub.anchor.scale:g})"
+                     if sub.anchor else "")
+            print(f"  [{len(episodes)}/{len(indices) * len(scales)}] {sub.shape_name} "
+                  f"x{sub.scale:g}{extra}: {length} frames in {episodes[-1]['seconds']:.1f} s")
+        start = time.perf_counter()
+    return {"timings": timings, "episodes": episodes}

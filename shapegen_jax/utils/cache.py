@@ -1,0 +1,121 @@
+"""One content-hash cache for everything a run may reuse: GT SDF samples, plugged warps
+W_a0, evaluation libraries, replay verdicts.
+
+An entry lives at <root>/<namespace>/<key>, where key is a hash of everything the
+entry depends on (`content_key`), so a changed input is a different entry and a stale
+one is never read. Entries are written to a temporary sibling and renamed into place, so
+an interrupted run leaves no half-written entry behind. Where code decides a cached
+result (the replay verdicts), `source_digest` puts that code's text into the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import types
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+CACHE_ENV_VAR = "SHAPEGEN_CACHE"  # overrides the default cache root
+KEY_LENGTH = 16
+
+
+def default_root() -> Path:
+    """$SHAPEGEN_CACHE if set, else cache/ in the current folder (git-ignored)."""
+    root = os.environ.get(CACHE_ENV_VAR)
+    return Path(root) if root else Path("cache")
+
+
+def _update(digest, part: Any) -> None:
+    """Feeds one part into the hash, typed, so that e.g. b"1" and "1" differ."""
+    if isinstance(part, bytes):
+        digest.update(b"b" + len(part).to_bytes(8, "little") + part)
+    elif isinstance(part, np.ndarray):
+        array = np.ascontiguousarray(part)
+        digest.update(f"a{array.dtype.str}{array.shape}".encode())
+        digest.update(array.tobytes())
+    elif dataclasses.is_dataclass(part) and not isinstance(part, type):
+        _update(digest, json.dumps(dataclasses.asdict(part), sort_keys=True, default=str))
+    elif isinstance(part, (list, tuple)):
+        digest.update(f"l{len(part)}".encode())
+        for item in part:
+            _update(digest, item)
+    else:
+        text = part if isinstance(part, str) else json.dumps(part, sort_keys=True, default=str)
+        _update(digest, text.encode())
+
+
+def content_key(*parts: Any, length: int = KEY_LENGTH) -> str:
+    """A hex hash of parts: bytes, str, numpy arrays (dtype, shape and bytes), dataclasses
+    (their fields), lists/tuples of these, or anything JSON can write."""
+    digest = hashlib.sha1()
+    for part in parts:
+        _update(digest, part)
+    return digest.hexdigest()[:length]
+
+
+def source_digest(*modules: types.ModuleType) -> str:
+    """A hash of the source text of modules and packages (every .py file under a
+    package), for keys of results that the code itself decides."""
+    files: list[Path] = []
+    for module in modules:
+        path = Path(module.__file__)
+        files += sorted(path.parent.rglob("*.py")) if path.name == "__init__.py" else [path]
+    return content_key(*[str(f.name) for f in files], *[f.read_bytes() for f in files])
+
+
+class ContentCache:
+    """<root>/<namespace>/<key> entries: files, folders or JSON documents."""
+
+    def __init__(self, root: str | os.PathLike | None, namespace: str):
+        self.root = Path(root) if root is not None else default_root()
+        self.directory = self.root / namespace
+
+    def path(self, key: str, suffix: str = "") -> Path:
+        return self.directory / f"{key}{suffix}"
+
+    def _publish(self, build: Callable[[Path], None], target: Path, is_dir: bool) -> Path:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        scratch = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=self.directory))
+        try:
+            built = scratch / target.name
+            if is_dir:
+                built.mkdir()
+            build(built)
+            if target.exists():  # another process got there first: theirs is as good
+                return target
+            os.replace(built, target)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+        return target
+
+    def folder(self, key: str, build: Callable[[Path], None]) -> tuple[Path, bool]:
+        """(<entry folder>, hit): build(folder) fills a new folder when the entry is
+        missing. hit is True when it was already there."""
+        target = self.path(key)
+        if target.is_dir():
+            return target, True
+        return self._publish(build, target, is_dir=True), False
+
+    def file(self, key: str, suffix: str, build: Callable[[Path], None]) -> tuple[Path, bool]:
+        """(<entry file>, hit): build(path) writes the file when the entry is missing."""
+        target = self.path(key, suffix)
+        if target.is_file():
+            return target, True
+        return self._publish(build, target, is_dir=False), False
+
+    def json(self, key: str, compute: Callable[[], Any]) -> Any:
+        """The JSON document of an entry, computed (and stored) when missing."""
+        target = self.path(key, ".json")
+        if target.is_file():
+            return json.loads(target.read_text())
+        value = compute()
+        self._publish(lambda path: path.write_text(json.dumps(value, indent=1)), target,
+                      is_dir=False)
+        return value
