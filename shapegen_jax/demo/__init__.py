@@ -1,5 +1,6 @@
-"""Source demos: the folder format a robot user records (format.py) and the paper's
-annotation.json schema (annotation.py).
+"""Source demos: the folder a robot user records, its schema and checks (schema.py),
+loading (load.py) and writing (write.py), and the paper's annotation.json
+(annotation.py).
 
     from shapegen_jax import demo
     source = demo.load_demo("demos/hang_mug_0", library_categories=["mug"])
@@ -15,16 +16,10 @@ from shapegen_jax.demo.annotation import (
     load_annotation,
     parse_annotation,
 )
-from shapegen_jax.demo.format import (
-    KEYPOINT_TOLERANCE,
-    RIGIDITY_TOLERANCE,
-    CameraMeta,
-    DemoObject,
-    SourceDemo,
-    load_canonical_mesh,
-    load_demo,
-    write_demo,
-)
+from shapegen_jax.demo.load import load_canonical_mesh, load_demo
+from shapegen_jax.demo.schema import (KEYPOINT_TOLERANCE, RIGIDITY_TOLERANCE, CameraMeta,
+                                      DemoObject, SourceDemo)
+from shapegen_jax.demo.write import write_demo
 
 __all__ = [
     "KEYPOINT_TOLERANCE", "MODES", "RIGIDITY_TOLERANCE", "Annotation", "CameraMeta",

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from shapegen_jax.errors import DemoFormatError
+from shapegen_jax.geometry import transforms as T
 
 MODES = ("simple", "rigid")
 # Kabsch needs three points that span a plane; fewer leave a rotation undetermined.
@@ -135,8 +136,7 @@ class Annotation:
         def apply(name: str, points: np.ndarray | None) -> np.ndarray | None:
             if points is None or name not in transforms:
                 return points
-            transform = np.asarray(transforms[name], dtype=np.float64)
-            return points @ transform[:3, :3].T + transform[:3, 3]
+            return T.apply(np.asarray(transforms[name], dtype=np.float64), points)
 
         objects = {}
         for name, obj in self.objects.items():

@@ -39,7 +39,8 @@ from shapegen_jax.correspondence import baselines
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.generation.planning import plan_episode
-from shapegen_jax.generation.substitution import AnchorSource, anchor_objects, substitutions
+from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, anchor_objects,
+                                                  substitutions)
 from shapegen_jax.library import ShapeLibrary
 from shapegen_jax.utils.cache import ContentCache, content_key, source_digest
 from shapegen_jax.world import expert as E
@@ -95,13 +96,13 @@ class TaskSetup:
     worlds: list
     object_name: str
     anchor_name: str | None
-    library: object
+    library: ShapeLibrary
     test_indices: list[int]
     shapes: dict
-    plugged: object
-    anchor_library: object = None
+    plugged: PointMapper
+    anchor_library: ShapeLibrary | None = None
     anchor_indices: list[int] = dataclasses.field(default_factory=list)
-    anchor_plugged: object = None
+    anchor_plugged: PointMapper | None = None
     mappers: dict = dataclasses.field(default_factory=dict)
     inputs_key: str = ""  # hash of the demos' world.json and actions and the libraries' shapes
 
@@ -146,11 +147,12 @@ EvalLibrary = tuple[ShapeLibrary, list, dict]
 
 
 def prepare_task(task: str, demo_paths: Sequence[Path],
-                 eval_library: Callable[[str], EvalLibrary], plug_cache: Path | None,
+                 eval_library: Callable[[str], EvalLibrary], cache_root: Path | None,
                  progress: bool = True) -> TaskSetup:
     """A task's TaskSetup from its recorded demos (folders with world.json) and the eval
     library of each category (eval_library(category)): the demos and worlds loaded, the
-    source object (and pour_water's static mug) plugged into its eval library."""
+    source object (and pour_water's static mug) plugged into its eval library (plugs and
+    GT samples kept in the content cache at cache_root)."""
     if task not in E.TASKS:
         raise ConfigError(f"tasks: unknown '{task}'; known: " + ", ".join(E.TASKS))
     demos = [load_demo(p) for p in demo_paths]
@@ -158,7 +160,7 @@ def prepare_task(task: str, demo_paths: Sequence[Path],
     name = worlds[0][1]["gripped"]
     library, indices, shapes = eval_library(E.TASK_CATEGORY[task])
     plugged = library.plug(demos[0].objects[name].mesh, name=f"{name}_scan",
-                           progress=progress, cache_dir=plug_cache)
+                           progress=progress, cache_dir=cache_root, sample_cache=cache_root)
     setup = TaskSetup(task=task, demos=demos, worlds=[w for w, _ in worlds], object_name=name,
                       anchor_name=None, library=library, test_indices=indices,
                       shapes=dict(shapes), plugged=plugged,
@@ -173,7 +175,7 @@ def prepare_task(task: str, demo_paths: Sequence[Path],
         setup.shapes.update(a_shapes)
         setup.anchor_plugged = a_library.plug(demos[0].objects[anchor].mesh,
                                               name=f"{anchor}_scan", progress=progress,
-                                              cache_dir=plug_cache)
+                                              cache_dir=cache_root, sample_cache=cache_root)
     return setup
 
 

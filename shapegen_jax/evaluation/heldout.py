@@ -88,7 +88,8 @@ def evaluation_library(base_dir: str | Path, shapes: Sequence[ProceduralShape],
         library = ShapeLibrary.load(base_dir)
         if progress:
             print(f"adding {len(shapes)} test {category}s to {base_dir} -> {path.name}")
-        library.add_shapes(list(shapes), names=names, progress=progress)
+        library.add_shapes(list(shapes), names=names, progress=progress,
+                           sample_cache=cache_root)
         library.save(path)
 
     path, _ = ContentCache(cache_root, "eval_libraries").folder(key, build)

@@ -31,7 +31,7 @@ import trimesh
 from shapegen_jax.errors import GenerationError
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig
-from shapegen_jax.geometry import se3
+from shapegen_jax.geometry import se3, transforms
 
 
 def pixel_rays(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -75,7 +75,7 @@ class ObjectRenderer:
     def _box(self, pose: np.ndarray) -> tuple[int, int, int, int] | None:
         """Pixel rectangle (u0, u1, v0, v1), end-exclusive, that holds the projection of
         the mesh at pose; None when it is entirely off screen or behind the camera."""
-        corners = self.corners @ pose[:3, :3].T + pose[:3, 3]
+        corners = transforms.apply(pose, self.corners)
         if np.all(corners[:, 2] <= 1e-6):
             return None
         if np.any(corners[:, 2] <= 1e-6):  # straddles the camera plane: cast everything

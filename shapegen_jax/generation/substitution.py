@@ -17,6 +17,8 @@ import numpy as np
 import trimesh
 
 from shapegen_jax.errors import GenerationError, ShapeGenError
+from shapegen_jax.library import ShapeLibrary
+from shapegen_jax.shapes.sources import ShapeRecord
 
 
 class PointMapper(Protocol):
@@ -28,8 +30,8 @@ class PointMapper(Protocol):
       record: the ShapeRecord of S_a (its mesh sets the relative scale).
     """
 
-    library: object
-    record: object
+    library: ShapeLibrary
+    record: ShapeRecord
 
     def map_points(self, points_a: np.ndarray, j) -> np.ndarray:
         """points_a [N, 3] (S_a's frame, m) -> [J, N, 3] on shapes j (a list), or [N, 3]

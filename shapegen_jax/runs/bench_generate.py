@@ -109,7 +109,7 @@ def run(config: BenchGenerateConfig, workspace: Workspace = Workspace(),
     indices = resolve_shapes(library, gen.shapes, gen.include_template)
     began = time.perf_counter()
     plugged = library.plug(demo.objects[object_name].mesh, name=f"{object_name}_scan",
-                           progress=progress)
+                           progress=progress, sample_cache=workspace.cache())
     seconds_plug = time.perf_counter() - began
 
     zarr_path = os.path.join(out_dir, "bench.zarr")

@@ -200,14 +200,14 @@ def pair_methods(names: Sequence[str], shape_a: PreparedShape, shape_b: Prepared
 
 
 def paper_library_config(base: LibraryConfig, paper: PaperWarpConfig,
-                         template: ShapeRecord) -> LibraryConfig:
+                         template: ShapeRecord, sample_cache: Path | None = None) -> LibraryConfig:
     """The library config of the paper's warps: grid-only samples at the paper's
     resolution, H and S of DIT, batch 8196 and as many steps as `epochs` passes over
     the template's near-surface samples take (plug warps reuse that step count: their
     sources have about as many samples)."""
     samples = dataclasses.replace(base.samples, grid_resolution=paper.grid_resolution,
                                   num_surface=0)
-    data = training_samples(template.mesh_unit, samples)
+    data = training_samples(template.mesh_unit, samples, cache_dir=sample_cache)
     points, _ = near_surface(data.points, data.sdf, base.warp_band)
     steps = max(1, math.ceil(paper.epochs * len(points) / paper.batch_size))
     model = dataclasses.replace(base.warp.model, hidden_size=paper.hidden_size,
@@ -218,10 +218,11 @@ def paper_library_config(base: LibraryConfig, paper: PaperWarpConfig,
 
 
 def _build_library(records: Sequence[ShapeRecord], config: LibraryConfig, category: str,
-                   seed: int, progress: bool) -> tuple[ShapeLibrary, dict]:
+                   seed: int, progress: bool, cache: Path | None = None
+                   ) -> tuple[ShapeLibrary, dict]:
     began = time.perf_counter()
     library = ShapeLibrary.build(list(records), template=0, config=config, category=category,
-                                 seed=seed, progress=progress)
+                                 seed=seed, progress=progress, sample_cache=cache)
     info = {"shapes": library.names, "seconds_total": time.perf_counter() - began,
             **{k: library.timings[k] for k in ("seconds_sdf", "seconds_warps")},
             "warp_steps": config.warp.steps, "warp_hidden_size": config.warp.model.hidden_size}
@@ -231,7 +232,7 @@ def _build_library(records: Sequence[ShapeRecord], config: LibraryConfig, catego
 # ----------------------------------------------------------------------------- procedural
 
 def evaluate_category(category: str, config: CorrespondenceConfig, progress: bool = True,
-                      ) -> tuple[list[PairResult], dict, dict]:
+                      cache: Path | None = None) -> tuple[list[PairResult], dict, dict]:
     """Builds the category's library, plugs each source and scores every method on every
     (source, library shape) pair.
 
@@ -242,12 +243,13 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
     library_records = resolve_shapes(category, config.num_library_shapes + 1,
                                      first_seed=config.library_first_seed, where=where)
     library, info = _build_library(library_records, config.library, category, config.seed,
-                                   progress)
+                                   progress, cache)
     paper_library = None
     if PAPER_METHOD in names:
-        paper_config = paper_library_config(config.library, config.paper, library.records[0])
+        paper_config = paper_library_config(config.library, config.paper, library.records[0],
+                                            cache)
         paper_library, info["paper"] = _build_library(library_records, paper_config, category,
-                                                      config.seed, progress)
+                                                      config.seed, progress, cache)
     sources = procedural_records(category, matching_seeds(
         category, config.num_sources, config.source_first_seed, where))
     targets = list(range(0 if config.include_template_target else 1, library.num_shapes))
@@ -257,13 +259,15 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
     for index, source in enumerate(sources):
         shape_a = PreparedShape(source)
         began = time.perf_counter()
-        plugged = library.plug(source, name=source.name, progress=progress)
+        plugged = library.plug(source, name=source.name, progress=progress,
+                               sample_cache=cache)
         plug_seconds = {"shapegen": time.perf_counter() - began}
         plug_seconds["shapegen_norefine"] = plug_seconds["shapegen"]
         paper_plugged = None
         if paper_library is not None:
             began = time.perf_counter()
-            paper_plugged = paper_library.plug(source, name=source.name, progress=progress)
+            paper_plugged = paper_library.plug(source, name=source.name, progress=progress,
+                                               sample_cache=cache)
             plug_seconds[PAPER_METHOD] = time.perf_counter() - began
         info["plug_seconds"][source.name] = plug_seconds
         for j in targets:
@@ -307,7 +311,8 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
 # ----------------------------------------------------------------------------- real kettles
 
 
-def kettle_part_transfer(config: CorrespondenceConfig, progress: bool = True) -> dict:
+def kettle_part_transfer(config: CorrespondenceConfig, progress: bool = True,
+                         cache: Path | None = None) -> dict:
     """Part-label transfer between the two real kettles, both ways (module docstring).
 
     Returns {"methods": {name: {"balanced_acc", "directions": {"a->b": {balanced_acc,
@@ -328,12 +333,14 @@ def kettle_part_transfer(config: CorrespondenceConfig, progress: bool = True) ->
         raise ConfigError(f"kettles have different parts: {part_names} vs "
                           f"{list(records[1].part_names)}")
     names = config.method_names()
-    library, info = _build_library(records, config.library, "kettle", config.seed, progress)
+    library, info = _build_library(records, config.library, "kettle", config.seed, progress,
+                                   cache)
     paper_library = None
     if PAPER_METHOD in names:
-        paper_config = paper_library_config(config.library, config.paper, library.records[0])
+        paper_config = paper_library_config(config.library, config.paper, library.records[0],
+                                            cache)
         paper_library, info["paper"] = _build_library(records, paper_config, "kettle",
-                                                      config.seed, progress)
+                                                      config.seed, progress, cache)
     prepared = [PreparedShape(r) for r in library.records]
 
     # Each direction a -> b plugs kettle a as the scan and maps with W_ab, as the
@@ -345,7 +352,7 @@ def kettle_part_transfer(config: CorrespondenceConfig, progress: bool = True) ->
         for a, b in ((0, 1), (1, 0)):
             began = time.perf_counter()
             plugged = lib.plug(lib.records[a], name=f"{lib.records[a].name}_scan",
-                               progress=progress)
+                               progress=progress, sample_cache=cache)
             plug_seconds[tag] = plug_seconds.get(tag, 0.0) + time.perf_counter() - began
             warps.setdefault(tag, {})[(a, b)] = (warp_method(plugged, b),
                                                  warp_method(plugged, b, refine=False))
@@ -423,7 +430,8 @@ def run(config: CorrespondenceConfig, workspace: Workspace = Workspace(),
     began = time.perf_counter()
     results, libraries, figures, keypoint_names = [], {}, [], {}
     for category in config.categories:
-        category_results, info, figure = evaluate_category(category, config, progress)
+        category_results, info, figure = evaluate_category(category, config, progress,
+                                                                 workspace.cache())
         results += category_results
         keypoint_names[category] = info.pop("keypoint_names")
         libraries[category] = info
@@ -434,7 +442,7 @@ def run(config: CorrespondenceConfig, workspace: Workspace = Workspace(),
         if not Path(config.kettle_mesh_dir).is_dir():
             raise ConfigError(f"{config.kettle_mesh_dir}: kettle mesh directory does not "
                               "exist (pass --kettle_mesh_dir='' to skip the real kettles)")
-        kettle = kettle_part_transfer(config, progress)
+        kettle = kettle_part_transfer(config, progress, workspace.cache())
         libraries["kettle_real"] = kettle["library"]
 
     def plug_seconds(name: str, category: str) -> float:

@@ -89,7 +89,9 @@ def run(config: FitSDFsConfig, workspace: Workspace = Workspace(), progress: boo
     records = load_records(config)
     names = [r.name for r in records]
 
-    sample_sets = [training_samples(r.mesh_unit, config.samples) for r in records]
+    cache = workspace.cache()
+    sample_sets = [training_samples(r.mesh_unit, config.samples, cache_dir=cache)
+                   for r in records]
     data = stack_samples([s.points for s in sample_sets], [s.sdf for s in sample_sets])
     keys = shape_keys(config.seed, len(records))
     result = fit_sdfs(data, keys, config.fit, checkpoint_dir=config.checkpoint_dir or None,
@@ -103,7 +105,8 @@ def run(config: FitSDFsConfig, workspace: Workspace = Workspace(), progress: boo
             fit_sdfs(single, keys[k:k + 1], config.fit, progress=False)
         loop_seconds = time.perf_counter() - began
 
-    held_out = [training_samples(r.mesh_unit, config.samples, held_out=True) for r in records]
+    held_out = [training_samples(r.mesh_unit, config.samples, held_out=True, cache_dir=cache)
+                for r in records]
     per_shape = evaluate_reconstructions(config.fit.model, result.params, records, held_out,
                                          config.eval_resolution, config.eval_points,
                                          config.seed)

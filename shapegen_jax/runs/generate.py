@@ -67,7 +67,7 @@ class GenerateConfig(GenerationConfig):
                 else workspace.results(f"generate_{self.demo_name()}"))
 
     def plug_cache_dir(self, workspace: Workspace) -> Path | None:
-        return workspace.cache("plugs") if self.plug_cache else None
+        return workspace.cache() if self.plug_cache else None
 
 
 # --quick: tiny settings for tests and smoke checks (explicit flags still win).
@@ -101,7 +101,8 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(),
     indices = resolve_shapes(library, config.shapes, config.include_template)
     t_loaded = time.perf_counter()
     plugged = library.plug(demo.objects[object_name].mesh, name=f"{object_name}_scan",
-                           progress=progress, cache_dir=config.plug_cache_dir(workspace))
+                           progress=progress, cache_dir=config.plug_cache_dir(workspace),
+                           sample_cache=workspace.cache())
     anchor = anchor_source(demo, object_name, config, workspace, progress)
     t_plugged = time.perf_counter()
     zarr_path = config.zarr_path(workspace)
@@ -152,7 +153,8 @@ def anchor_source(demo, object_name: str, config: GenerateConfig, workspace: Wor
         raise GenerationError(f"anchor_library: {library_dir} holds {library.category} "
                               f"shapes, but anchor object '{name}' is a {category}")
     plugged = library.plug(demo.objects[name].mesh, name=f"{name}_scan", progress=progress,
-                           cache_dir=config.plug_cache_dir(workspace))
+                           cache_dir=config.plug_cache_dir(workspace),
+                           sample_cache=workspace.cache())
     return AnchorSource(plugged=plugged, object_name=name, anchored_by=object_name,
                         indices=tuple(resolve_shapes(library, ("all",), False)),
                         scales=tuple(config.scales), library_dir=str(library_dir))

@@ -47,4 +47,4 @@ def task_setups(config: ep.EvalConfig, workspace: Workspace,
 
     for task in config.tasks:
         paths = inputs.source_demos(workspace, task, config.num_demos, config.seed, progress)
-        yield ep.prepare_task(task, paths, eval_library, workspace.cache("plugs"), progress)
+        yield ep.prepare_task(task, paths, eval_library, workspace.cache(), progress)

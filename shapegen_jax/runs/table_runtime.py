@@ -158,7 +158,7 @@ def measure_library(config: TableRuntimeConfig, category: str, workspace: Worksp
     began = time.perf_counter()
     library = ShapeLibrary.build(records, template=0, config=config.library,
                                  category=category, seed=config.seed, checkpoint_dir=None,
-                                 progress=progress)
+                                 progress=progress, sample_cache=workspace.cache())
     seconds_build = time.perf_counter() - began
     path = library.save(Path(config.library_out) if config.library_out
                         else workspace.libraries() / f"table_runtime_{category}")

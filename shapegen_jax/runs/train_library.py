@@ -111,7 +111,8 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
     checkpoint_dir = config.checkpoint_dir or str(library_dir) + ".ckpt"
     library = ShapeLibrary.build(records, template=template, config=config.library,
                                  category=config.category, seed=config.seed,
-                                 checkpoint_dir=checkpoint_dir, progress=progress)
+                                 checkpoint_dir=checkpoint_dir, progress=progress,
+                                 sample_cache=workspace.cache())
     seconds_total = time.perf_counter() - began
     path = library.save(library_dir)
 

@@ -41,14 +41,17 @@ def _update(digest, part: Any) -> None:
         digest.update(f"a{array.dtype.str}{array.shape}".encode())
         digest.update(array.tobytes())
     elif dataclasses.is_dataclass(part) and not isinstance(part, type):
-        _update(digest, json.dumps(dataclasses.asdict(part), sort_keys=True, default=str))
+        _update(digest, dataclasses.asdict(part))
     elif isinstance(part, (list, tuple)):
         digest.update(f"l{len(part)}".encode())
         for item in part:
             _update(digest, item)
+    elif isinstance(part, str):
+        data = part.encode()
+        digest.update(b"s" + len(data).to_bytes(8, "little") + data)
     else:
-        text = part if isinstance(part, str) else json.dumps(part, sort_keys=True, default=str)
-        _update(digest, text.encode())
+        data = json.dumps(part, sort_keys=True, default=str).encode()
+        digest.update(b"j" + len(data).to_bytes(8, "little") + data)
 
 
 def content_key(*parts: Any, length: int = KEY_LENGTH) -> str:

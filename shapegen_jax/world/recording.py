@@ -4,7 +4,7 @@ recorded folder back into its world.
     record_episode(run_expert("hang_mug", shape, rng), make_camera(), Path("demos/x"))
     world, record = load_world("demos/x")
 
-Each folder is a complete source demo (shapegen_jax/demo/format.py) plus world.json,
+Each folder is a complete source demo (shapegen_jax/demo/schema.py) plus world.json,
 what a replay needs to rebuild the same world: the camera, the props, the source
 shapes' (category, seed), their start poses (base frame) and the expert's event frames.
 """
@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shapegen_jax.demo.format import CameraMeta, write_demo
+from shapegen_jax.demo.schema import CameraMeta
+from shapegen_jax.demo.write import write_demo
 from shapegen_jax.utils.config_flags import save_json
 from shapegen_jax.world import expert as E
 from shapegen_jax.world import scene as W

@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from shapegen_jax.demo.format import ACTIONS_FILE, GRIPPER_FILE
+from shapegen_jax.demo.schema import ACTIONS_FILE, GRIPPER_FILE
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.geometry import transforms as T
 from shapegen_jax.shapes import procedural

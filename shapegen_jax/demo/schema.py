@@ -1,4 +1,4 @@
-"""The source-demo folder: what a robot user records with an RGB-D camera, SAM2 and
+"""The source-demo folder's schema: what a robot user records with an RGB-D camera, SAM2 and
 FoundationPose, and what function-aware generation reads.
 
     demo/
@@ -66,21 +66,18 @@ PNG headers (size and mode), and `depth(t)` reads one PNG.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import re
-import shutil
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+import re
+from typing import Any, Mapping
 
 import cv2
 import jax
 import numpy as np
-import trimesh
 from PIL import Image
+import trimesh
 
-from shapegen_jax.demo.annotation import Annotation, parse_annotation, read_json
-from shapegen_jax.errors import ConfigError, DemoFormatError, MeshLoadError
+from shapegen_jax.demo.annotation import Annotation
+from shapegen_jax.errors import ConfigError, DemoFormatError
 from shapegen_jax.geometry import se3
 from shapegen_jax.shapes import mesh_io
 
@@ -106,9 +103,9 @@ DEFAULT_UP_AXIS, DEFAULT_FRONT_AXIS, DEFAULT_CENTER = "z", "x", "base"
 CENTERS = ("base", "bbox", "none")
 
 # PIL modes by image kind. PIL reads only the header, so checking all frames is cheap.
-_DEPTH_MODES = ("I;16", "I;16B", "I;16L")
-_MASK_MODES = ("L", "1")
-_RGB_MODES = ("RGB",)
+DEPTH_MODES = ("I;16", "I;16B", "I;16L")
+MASK_MODES = ("L", "1")
+RGB_MODES = ("RGB",)
 
 
 # ----------------------------------------------------------------------------- records
@@ -150,20 +147,20 @@ class CameraMeta:
     @classmethod
     def from_json(cls, data: Mapping[str, Any], source: str = META_FILE) -> "CameraMeta":
         """Validates the camera fields of a meta.json dict; DemoFormatError on failure."""
-        intrinsics = _matrix(data, "intrinsics", (3, 3), source)
+        intrinsics = matrix_field(data, "intrinsics", (3, 3), source)
         if not np.allclose(intrinsics[2], [0.0, 0.0, 1.0]) or intrinsics[0, 0] <= 0 \
                 or intrinsics[1, 1] <= 0:
             raise DemoFormatError(f"{source}: intrinsics: must be [[fx,0,cx],[0,fy,cy],"
                                   f"[0,0,1]] with fx, fy > 0, got {intrinsics.tolist()}")
-        T_c2b = _matrix(data, "T_c2b", (4, 4), source)
+        T_c2b = matrix_field(data, "T_c2b", (4, 4), source)
         error = float(rigidity_errors(T_c2b)[0])
         if not error < RIGIDITY_TOLERANCE:
             raise DemoFormatError(f"{source}: T_c2b: not a rigid transform (rigidity error "
                                   f"{error:.3g} > {RIGIDITY_TOLERANCE:g})")
-        return cls(intrinsics=intrinsics, width=_positive(data, "width", source, integer=True),
-                   height=_positive(data, "height", source, integer=True),
-                   depth_scale=_positive(data, "depth_scale", source),
-                   T_c2b=T_c2b, fps=_positive(data, "fps", source))
+        return cls(intrinsics=intrinsics, width=positive_field(data, "width", source, integer=True),
+                   height=positive_field(data, "height", source, integer=True),
+                   depth_scale=positive_field(data, "depth_scale", source),
+                   T_c2b=T_c2b, fps=positive_field(data, "fps", source))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -231,7 +228,7 @@ class SourceDemo:
     def depth(self, t: int) -> np.ndarray:
         """Frame t's depth, [H, W] float32 metres (0 = no reading)."""
         path = self.root / DEPTH_DIR / f"{self._frame(t):06d}.png"
-        return _read_depth(path, self.camera)
+        return read_depth(path, self.camera)
 
     def rgb(self, t: int) -> np.ndarray | None:
         """Frame t's colour image, [H, W, 3] uint8 RGB, or None without rgb/."""
@@ -286,7 +283,7 @@ def rigidity_errors(transforms: np.ndarray) -> np.ndarray:
     return np.asarray(_rigidity_error_jit(batch), np.float64)[:count]
 
 
-def _matrix(data: Mapping[str, Any], key: str, shape: tuple[int, ...], source: str) -> np.ndarray:
+def matrix_field(data: Mapping[str, Any], key: str, shape: tuple[int, ...], source: str) -> np.ndarray:
     if key not in data:
         raise DemoFormatError(f"{source}: {key}: missing")
     try:
@@ -300,7 +297,7 @@ def _matrix(data: Mapping[str, Any], key: str, shape: tuple[int, ...], source: s
     return array
 
 
-def _positive(data: Mapping[str, Any], key: str, source: str, integer: bool = False):
+def positive_field(data: Mapping[str, Any], key: str, source: str, integer: bool = False):
     if key not in data:
         raise DemoFormatError(f"{source}: {key}: missing")
     value = data[key]
@@ -312,7 +309,7 @@ def _positive(data: Mapping[str, Any], key: str, source: str, integer: bool = Fa
     return value
 
 
-def _frame_count(directory: Path, expected: int | None, reference: str | None) -> int:
+def frame_count(directory: Path, expected: int | None, reference: str | None) -> int:
     """Number of %06d.png frames in `directory`, which must be numbered 0..L-1 without
     gaps, and equal `expected` (the count of `reference`) when given."""
     if not directory.is_dir():
@@ -339,15 +336,15 @@ def _frame_count(directory: Path, expected: int | None, reference: str | None) -
     return count
 
 
-def _check_images(directory: Path, count: int, camera: CameraMeta, modes: tuple[str, ...],
+def check_images(directory: Path, count: int, camera: CameraMeta, modes: tuple[str, ...],
                   what: str) -> None:
     """Reads only the PNG headers of frames 0..count-1: size must be W x H and the mode
     one of `modes`."""
     for t in range(count):
-        _check_image(directory / f"{t:06d}.png", camera, modes, what)
+        check_image(directory / f"{t:06d}.png", camera, modes, what)
 
 
-def _check_image(path: Path, camera: CameraMeta, modes: tuple[str, ...], what: str) -> None:
+def check_image(path: Path, camera: CameraMeta, modes: tuple[str, ...], what: str) -> None:
     if not path.is_file():
         raise DemoFormatError(f"{path}: file missing")
     try:
@@ -364,7 +361,7 @@ def _check_image(path: Path, camera: CameraMeta, modes: tuple[str, ...], what: s
         raise DemoFormatError(f"{path}: must be {what}, got PIL mode {mode}")
 
 
-def _read_depth(path: Path, camera: CameraMeta) -> np.ndarray:
+def read_depth(path: Path, camera: CameraMeta) -> np.ndarray:
     """uint16 depth PNG -> [H, W] float32 metres."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
@@ -373,81 +370,6 @@ def _read_depth(path: Path, camera: CameraMeta) -> np.ndarray:
         raise DemoFormatError(f"{path}: must be uint16 {camera.height}x{camera.width}, "
                               f"got {raw.dtype} {raw.shape}")
     return raw.astype(np.float32) * np.float32(camera.depth_scale)
-
-
-def _load_array(path: Path, shape: tuple[int, ...]) -> np.ndarray:
-    """A .npy of `shape` (-1 matches anything) with finite values, as float64."""
-    if not path.is_file():
-        raise DemoFormatError(f"{path}: file missing")
-    try:
-        array = np.load(path, allow_pickle=False)
-    except Exception as error:  # noqa: BLE001 - numpy's errors vary by corruption
-        raise DemoFormatError(f"{path}: cannot be read as .npy ({type(error).__name__})") from None
-    if array.ndim != len(shape) or any(s != -1 and a != s for a, s in zip(array.shape, shape)):
-        wanted = "[" + ", ".join("L" if s == -1 else str(s) for s in shape) + "]"
-        raise DemoFormatError(f"{path}: shape {list(array.shape)}, expected {wanted}")
-    if not np.issubdtype(array.dtype, np.number):
-        raise DemoFormatError(f"{path}: dtype {array.dtype} is not numeric")
-    array = array.astype(np.float64)
-    finite = np.isfinite(array).reshape(len(array), -1).all(axis=1)
-    if not finite.all():
-        raise DemoFormatError(f"{path}: frame {int(np.argmin(finite))} contains NaN or inf")
-    return array
-
-
-def _load_transforms(path: Path, count: int, reference: str) -> np.ndarray:
-    """[L, 4, 4] rigid transforms; L must equal `count`."""
-    transforms = _load_array(path, (-1, 4, 4))
-    if len(transforms) != count:
-        raise DemoFormatError(f"{path}: {len(transforms)} frames, but {reference} has {count}")
-    errors = rigidity_errors(transforms)
-    if not np.all(errors < RIGIDITY_TOLERANCE):
-        t = int(np.argmax(errors))
-        raise DemoFormatError(f"{path}: frame {t} is not a rigid transform (rigidity error "
-                              f"{errors[t]:.3g} > {RIGIDITY_TOLERANCE:g})")
-    return transforms
-
-
-def _mesh_path(root: Path, name: str) -> Path:
-    for extension in mesh_io.MESH_EXTENSIONS:
-        path = root / MESHES_DIR / f"{name}{extension}"
-        if path.is_file():
-            return path
-    raise DemoFormatError(f"{root / MESHES_DIR / name}.obj: file missing (mesh of object "
-                          f"'{name}' of {META_FILE})")
-
-
-def load_canonical_mesh(path: Path, up_axis: str = DEFAULT_UP_AXIS,
-                        front_axis: str = DEFAULT_FRONT_AXIS, center: str = DEFAULT_CENTER
-                        ) -> tuple[trimesh.Trimesh, np.ndarray]:
-    """A scanned mesh in its canonical frame, unscaled (module docstring).
-
-    Returns:
-      mesh: trimesh, metres, canonical frame.
-      file_to_canonical: [4, 4] float64 rigid transform F, file -> canonical.
-    """
-    if center not in CENTERS:
-        raise DemoFormatError(f"{path}: center '{center}' unknown; use " + ", ".join(CENTERS))
-    try:
-        mesh, info = mesh_io.load_shape(path, up_axis=up_axis, front_axis=front_axis,
-                                        center="bbox" if center == "bbox" else "base")
-    except (MeshLoadError, ConfigError) as error:
-        raise DemoFormatError(str(error)) from None
-    transform = np.array(info.file_to_metric, dtype=np.float64)
-    shift = transform[:3, 3].copy()
-    if center == "none" or np.linalg.norm(shift) < SNAP_TRANSLATION:
-        transform[:3, 3] = 0.0
-        mesh.apply_translation(-shift)
-    # The rotation is a signed axis permutation; rounding it makes it exactly orthonormal.
-    transform[:3, :3] = np.round(transform[:3, :3])
-    return mesh, transform
-
-
-def _invert_rigid(transform: np.ndarray) -> np.ndarray:
-    inverse = np.eye(4)
-    inverse[:3, :3] = transform[:3, :3].T
-    inverse[:3, 3] = -transform[:3, :3].T @ transform[:3, 3]
-    return inverse
 
 
 def _surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
@@ -462,7 +384,7 @@ def _surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     return scene.compute_distance(query).numpy().astype(np.float64)
 
 
-def _check_keypoints(annotation: Annotation, objects: dict[str, DemoObject],
+def check_keypoints(annotation: Annotation, objects: dict[str, DemoObject],
                      source: str) -> None:
     """Every annotated point (canonical frame) within KEYPOINT_TOLERANCE of its mesh:
     functional points and gripper_keypoint on the object, anchor points on the anchor."""
@@ -499,7 +421,7 @@ def _check_keypoints(annotation: Annotation, objects: dict[str, DemoObject],
 # ----------------------------------------------------------------------------- loading
 
 
-def _parse_meta_objects(meta: Mapping[str, Any], source: str) -> dict[str, dict]:
+def parse_meta_objects(meta: Mapping[str, Any], source: str) -> dict[str, dict]:
     objects = meta.get("objects")
     if objects is None:
         raise DemoFormatError(f"{source}: objects: missing")
@@ -530,276 +452,3 @@ def _parse_meta_objects(meta: Mapping[str, Any], source: str) -> dict[str, dict]
         parsed[name] = {"category": category, "up_axis": str(up_axis),
                         "front_axis": str(front_axis), "center": center}
     return parsed
-
-
-def load_demo(path: str | os.PathLike,
-              library_categories: Iterable[str] | None = None) -> SourceDemo:
-    """Reads and validates a source-demo folder (module docstring) into canonical frames.
-
-    Args:
-      path: the demo folder.
-      library_categories: categories the Shape Library(ies) can substitute; when given,
-        every annotated object with functionals (the ones function-aware generation
-        replaces) must have one of them.
-
-    Returns a SourceDemo. Raises DemoFormatError (one line naming file and field) for
-    anything that generation could not use; nothing is generated from a demo that fails.
-    """
-    root = Path(path)
-    if not root.is_dir():
-        raise DemoFormatError(f"{root}: demo folder does not exist")
-
-    # Cheap checks first (JSON, headers, small arrays), the mesh loads last.
-    meta_path = root / META_FILE
-    meta = read_json(meta_path)
-    if not isinstance(meta, dict):
-        raise DemoFormatError(f"{meta_path}: must be a JSON object")
-    camera = CameraMeta.from_json(meta, str(meta_path))
-    meta_objects = _parse_meta_objects(meta, str(meta_path))
-    task = meta.get("task")
-    if task is not None and not isinstance(task, str):
-        raise DemoFormatError(f"{meta_path}: task: must be a string, got {task!r}")
-
-    depth_dir = root / DEPTH_DIR
-    num_frames = _frame_count(depth_dir, None, None)
-    reference = f"{depth_dir}/"
-    _check_images(depth_dir, num_frames, camera, _DEPTH_MODES, "a uint16 depth PNG")
-    if (root / RGB_DIR).exists():
-        _frame_count(root / RGB_DIR, num_frames, reference)
-        _check_images(root / RGB_DIR, num_frames, camera, _RGB_MODES, "an 8-bit RGB PNG")
-
-    annotation_path = root / ANNOTATION_FILE
-    annotation = parse_annotation(read_json(annotation_path), str(annotation_path), num_frames)
-    for name, obj in annotation.objects.items():
-        if name not in meta_objects:
-            raise DemoFormatError(
-                f"{annotation_path}: objects.{name}: not an object of {META_FILE} (it has no "
-                f"pose, mesh or mask); {META_FILE} objects: " + ", ".join(meta_objects))
-        if obj.category != meta_objects[name]["category"]:
-            raise DemoFormatError(
-                f"{annotation_path}: objects.{name}.category: '{obj.category}', but "
-                f"{META_FILE} says '{meta_objects[name]['category']}'")
-    if library_categories is not None:
-        available = sorted(set(library_categories))
-        for name, obj in annotation.objects.items():
-            if obj.functionals and obj.category not in available:
-                raise DemoFormatError(
-                    f"{annotation_path}: objects.{name}.category: the Shape Library has no "
-                    f"'{obj.category}' (library categories: {', '.join(available) or 'none'})")
-
-    file_poses = {}
-    for name in meta_objects:
-        mask_dir = root / MASKS_DIR / name
-        _frame_count(mask_dir, num_frames, reference)
-        _check_images(mask_dir, num_frames, camera, _MASK_MODES, "an 8-bit 0/255 mask PNG")
-        file_poses[name] = _load_transforms(root / POSES_DIR / f"{name}.npy", num_frames,
-                                            reference)
-        _mesh_path(root, name)  # exists: fail before the slow loads below
-    actions = _load_transforms(root / ACTIONS_FILE, num_frames, reference)
-    gripper = _load_array(root / GRIPPER_FILE, (-1,))
-    if len(gripper) != num_frames:
-        raise DemoFormatError(f"{root / GRIPPER_FILE}: {len(gripper)} frames, but "
-                              f"{reference} has {num_frames}")
-    if np.any(gripper < 0):
-        raise DemoFormatError(f"{root / GRIPPER_FILE}: frame {int(np.argmax(gripper < 0))} "
-                              "has a negative width")
-    empty_path = root / EMPTY_DEPTH_FILE
-    _check_image(empty_path, camera, _DEPTH_MODES, "a uint16 depth PNG")
-    empty_depth = _read_depth(empty_path, camera)
-
-    objects: dict[str, DemoObject] = {}
-    for name, entry in meta_objects.items():
-        mesh_path = _mesh_path(root, name)
-        mesh, file_to_canonical = load_canonical_mesh(mesh_path, entry["up_axis"],
-                                                      entry["front_axis"], entry["center"])
-        objects[name] = DemoObject(
-            name=name, category=entry["category"], mesh=mesh,
-            poses=file_poses[name] @ _invert_rigid(file_to_canonical),
-            file_to_canonical=file_to_canonical, mesh_path=mesh_path,
-            up_axis=entry["up_axis"], front_axis=entry["front_axis"], center=entry["center"])
-    annotation = annotation.transformed(
-        {name: obj.file_to_canonical for name, obj in objects.items()})
-    _check_keypoints(annotation, objects, str(annotation_path))
-
-    return SourceDemo(root=root, camera=camera, num_frames=num_frames, objects=objects,
-                      actions=actions, gripper=gripper, empty_depth=empty_depth,
-                      annotation=annotation, task=task)
-
-
-# ----------------------------------------------------------------------------- writing
-
-
-def _json_default(value: Any) -> Any:
-    """numpy arrays and scalars in an annotation dict become JSON lists and numbers."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"{type(value).__name__} is not JSON-serializable")
-
-
-# An innermost list of numbers: "[\n  1.0,\n  2.0\n]" as json.dumps(indent=2) writes it.
-_NUMBER_LIST = re.compile(r"\[\s*(-?[\d.eE+-]+(?:,\s*-?[\d.eE+-]+)*)\s*\]")
-
-
-def _write_json(path: Path, data: Any) -> None:
-    """Indented JSON with each point or matrix row on one line, so a person can read
-    meta.json's K and T_c2b and annotation.json's points."""
-    text = json.dumps(data, indent=2, default=_json_default)
-    compact = _NUMBER_LIST.sub(
-        lambda m: "[" + ", ".join(m.group(1).replace(",", " ").split()) + "]", text)
-    # A string value that looks like a number list must not be rewritten.
-    if json.loads(compact) == json.loads(text):
-        text = compact
-    path.write_text(text + "\n", encoding="utf-8")
-
-
-def _expect(name: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    array = np.asarray(array)
-    if array.shape != shape:
-        raise DemoFormatError(f"write_demo: {name}: shape {list(array.shape)}, "
-                              f"expected {list(shape)}")
-    return array
-
-
-def _depth_to_png(depth: np.ndarray, depth_scale: float) -> np.ndarray:
-    """[H, W] metres -> uint16 units. NaN, inf, <= 0 and out-of-range values become 0
-    (the sensor convention for "no reading") rather than being clipped to a false depth."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        units = np.round(np.asarray(depth, np.float64) / depth_scale)
-    valid = np.isfinite(units) & (units > 0) & (units <= np.iinfo(np.uint16).max)
-    return np.where(valid, units, 0).astype(np.uint16)
-
-
-def _write_png(path: Path, image: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), image):
-        raise DemoFormatError(f"{path}: could not be written")
-
-
-def _clear_previous(root: Path) -> None:
-    """Removes the entries of an earlier demo in `root`, so no stale frames survive a
-    shorter rewrite. Only DEMO_ENTRIES, and only in a folder that holds a meta.json:
-    anything else is never deleted."""
-    if not root.exists():
-        return
-    present = [root / entry for entry in DEMO_ENTRIES if (root / entry).exists()]
-    if present and not (root / META_FILE).is_file():
-        raise DemoFormatError(f"{root}: holds {present[0].name} but no {META_FILE}; not "
-                              "overwriting a folder that is not a demo")
-    for entry in present:
-        if entry.is_dir():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
-
-
-def write_demo(path: str | os.PathLike, camera: CameraMeta, depth: np.ndarray,
-               masks: Mapping[str, np.ndarray],
-               objects: Mapping[str, tuple[str, trimesh.Trimesh, np.ndarray]],
-               actions: np.ndarray, gripper: np.ndarray, empty_depth: np.ndarray,
-               annotation: dict | Annotation, rgb: np.ndarray | None = None,
-               task: str | None = None, *, validate: bool = True) -> Path:
-    """Writes a demo folder (module docstring) that load_demo reads back.
-
-    Meshes are written as given, with up_axis "z", front_axis "x" and center "none":
-    pass them in the canonical frame, so the file frame IS the canonical frame and
-    poses and annotation points come back unchanged. Only geometry is written to the
-    .obj (no materials).
-
-    Args:
-      path: the folder; created, or an earlier demo in it replaced (see _clear_previous).
-      camera: CameraMeta.
-      depth: [L, H, W] metres (0, NaN or inf = no reading).
-      masks: name -> [L, H, W] bool, one per object.
-      objects: name -> (category, mesh (trimesh, metres, canonical), poses [L, 4, 4]
-        canonical object -> camera).
-      actions: [L, 4, 4] end-effector poses in the base frame.
-      gripper: [L] widths in metres.
-      empty_depth: [H, W] metres.
-      annotation: the paper-schema dict (points in the meshes' frames), or an Annotation.
-      rgb: [L, H, W, 3] uint8 or None.
-      task: meta.json "task", or None.
-      validate: load the written folder with load_demo (all checks) before returning.
-
-    Returns the folder's Path. Raises DemoFormatError ("write_demo: <argument>: ...") on
-    inconsistent inputs, before anything is written.
-    """
-    root = Path(path)
-    H, W = camera.height, camera.width
-    depth = np.asarray(depth)
-    if depth.ndim != 3:
-        raise DemoFormatError(f"write_demo: depth: shape {list(depth.shape)}, expected [L, H, W]")
-    L = len(depth)
-    _expect("depth", depth, (L, H, W))
-    if set(masks) != set(objects):
-        raise DemoFormatError(f"write_demo: masks: names {sorted(masks)} differ from "
-                              f"objects {sorted(objects)}")
-    masks = {name: _expect(f"masks[{name}]", m, (L, H, W)) for name, m in masks.items()}
-    for name, entry in objects.items():
-        if len(entry) != 3 or not isinstance(entry[1], trimesh.Trimesh):
-            raise DemoFormatError(f"write_demo: objects[{name}]: must be (category, "
-                                  "trimesh mesh, poses [L, 4, 4])")
-        _expect(f"objects[{name}] poses", entry[2], (L, 4, 4))
-    actions = _expect("actions", actions, (L, 4, 4))
-    gripper = _expect("gripper", gripper, (L,))
-    empty_depth = _expect("empty_depth", empty_depth, (H, W))
-    if rgb is not None:
-        rgb = _expect("rgb", rgb, (L, H, W, 3))
-        if rgb.dtype != np.uint8:
-            raise DemoFormatError(f"write_demo: rgb: dtype {rgb.dtype}, expected uint8")
-    annotation_json = annotation.to_json() if isinstance(annotation, Annotation) else annotation
-    # Round-trip through JSON so numpy values are checked exactly as the file will be.
-    parsed = parse_annotation(json.loads(json.dumps(annotation_json, default=_json_default)),
-                              "write_demo: annotation", L)
-    for name, entry in parsed.objects.items():
-        if name not in objects:
-            raise DemoFormatError(f"write_demo: annotation: objects.{name} is not in objects "
-                                  f"({', '.join(objects)})")
-        if entry.category != objects[name][0]:
-            raise DemoFormatError(f"write_demo: annotation: objects.{name}.category "
-                                  f"'{entry.category}' differs from objects[{name}]'s "
-                                  f"'{objects[name][0]}'")
-
-    _clear_previous(root)
-    for folder in (DEPTH_DIR, POSES_DIR, MESHES_DIR):
-        (root / folder).mkdir(parents=True, exist_ok=True)
-    meta = camera.to_json()
-    # "none": the meshes are canonical already; re-centring them by load_shape's
-    # body-axis rule could move them by millimetres (module docstring).
-    meta["objects"] = {name: {"category": entry[0], "up_axis": DEFAULT_UP_AXIS,
-                              "front_axis": DEFAULT_FRONT_AXIS, "center": "none"}
-                       for name, entry in objects.items()}
-    if task is not None:
-        meta["task"] = task
-    _write_json(root / META_FILE, meta)
-    _write_json(root / ANNOTATION_FILE, annotation_json)
-
-    for t in range(L):
-        _write_png(root / DEPTH_DIR / f"{t:06d}.png", _depth_to_png(depth[t], camera.depth_scale))
-    _write_png(root / EMPTY_DEPTH_FILE, _depth_to_png(empty_depth, camera.depth_scale))
-    if rgb is not None:
-        (root / RGB_DIR).mkdir()
-        for t in range(L):
-            _write_png(root / RGB_DIR / f"{t:06d}.png", np.ascontiguousarray(rgb[t, ..., ::-1]))
-    for name, stack in masks.items():
-        folder = root / MASKS_DIR / name
-        folder.mkdir(parents=True)
-        images = np.where(stack.astype(bool), 255, 0).astype(np.uint8)
-        for t in range(L):
-            _write_png(folder / f"{t:06d}.png", images[t])
-    for name, (_, mesh, poses) in objects.items():
-        np.save(root / POSES_DIR / f"{name}.npy", np.asarray(poses, np.float64))
-        geometry = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces),
-                                   process=False)
-        geometry.export(root / MESHES_DIR / f"{name}.obj", file_type="obj")
-    np.save(root / ACTIONS_FILE, np.asarray(actions, np.float64))
-    np.save(root / GRIPPER_FILE, np.asarray(gripper, np.float64))
-    if validate:
-        load_demo(root)
-    return root
-
-
-__all__ = [
-    "KEYPOINT_TOLERANCE", "RIGIDITY_TOLERANCE", "CameraMeta", "DemoObject", "SourceDemo",
-    "load_canonical_mesh", "load_demo", "rigidity_errors", "write_demo",
-]
