@@ -11,6 +11,11 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache_dir()))
 enable_compilation_cache()
 
 
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 
@@ -20,3 +25,20 @@ def quick_workspace(tmp_path_factory):
     libraries and demos that one script builds (libraries/quick, demos/quick) are
     reused by the next instead of rebuilt."""
     return tmp_path_factory.mktemp("quick_workspace")
+
+
+@pytest.fixture
+def run_on_four_devices(tmp_path):
+    """run(script, timeout) runs `script` (python source; argv[1] is the tests folder,
+    argv[2] the .npz it writes) in a subprocess whose CPU poses as 4 devices, and returns
+    the loaded .npz: how a sharded fit is compared with this one-device process."""
+    def run(script: str, timeout: int = 300):
+        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+                   JAX_PLATFORMS="cpu")
+        out = tmp_path / "sharded.npz"
+        done = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent),
+                               str(out)], env=env, capture_output=True, text=True,
+                              timeout=timeout)
+        assert done.returncode == 0, done.stderr[-3000:]
+        return np.load(out)
+    return run

@@ -1,9 +1,9 @@
 """Correspondence baselines, the benchmark's metrics, and eval_correspondence.py --quick."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest

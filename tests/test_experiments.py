@@ -1,9 +1,9 @@
 """Every experiment script runs end to end with --quick and writes what it promises."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -1,11 +1,7 @@
 """Warp-training losses and the vmapped, sharded, resumable warp fit."""
 
 import dataclasses
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -250,14 +246,8 @@ _SHARDED_SCRIPT = textwrap.dedent("""
 SHARDED_LENGTHS = [900, 700, 800]
 
 
-def test_sharded_fit_equals_single_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
-    out = tmp_path / "sharded.npz"
-    done = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(Path(__file__).parent),
-                           str(out)], env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
-    sharded = np.load(out)
+def test_sharded_fit_equals_single_device(run_on_four_devices):
+    sharded = run_on_four_devices(_SHARDED_SCRIPT, timeout=300)
     # The single-device reference: each warp fitted alone, in this (one-device) process.
     points, sdf, counts = _sources(SHARDED_LENGTHS)
     targets, keys = _targets(3), shape_keys(7, 3)

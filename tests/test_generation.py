@@ -1,9 +1,9 @@
 """Function-aware generation: alignment, action correction, compositing, sampling, zarr."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -11,13 +11,13 @@ import pytest
 import trimesh
 import zarr
 
+from shapegen_jax.demo import load_demo
 from shapegen_jax.generation import (EpisodeWriter, ObjectRenderer, align_rigid, align_simple,
                                      anchor_offsets, composite_frames, correct_actions,
                                      correct_actions_matrix, coverage, downsample,
                                      gripper_offsets, interpolate_alignments,
                                      keyframe_alignments, object_poses, pose_rows,
                                      rows_to_poses)
-from shapegen_jax.demo import load_demo
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import SourceFrames, composite_chunks
 from shapegen_jax.generation.planning import plan_episode

@@ -8,8 +8,8 @@ import pytest
 from shapegen_jax.geometry import transforms as T
 from shapegen_jax.world import expert as E
 from shapegen_jax.world import scene as W
-from shapegen_jax.world.recording import DEFAULT_SEEDS
 from shapegen_jax.world import predicates as P
+from shapegen_jax.world.recording import DEFAULT_SEEDS
 from shapegen_jax.world.replay import ReplayObject, shape_of
 
 

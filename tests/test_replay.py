@@ -5,9 +5,9 @@ and a demo folder replays from its world.json."""
 import numpy as np
 import pytest
 
-from shapegen_jax.world import expert as E
 from shapegen_jax.runs.make_demo import make_demos
 from shapegen_jax.runs.workspace import Workspace
+from shapegen_jax.world import expert as E
 from shapegen_jax.world import recording as make
 from shapegen_jax.world import scene as W
 from shapegen_jax.world import predicates as P

@@ -1,10 +1,6 @@
 """Neural SDF modules and the vmapped SDF fit."""
 
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -118,14 +114,8 @@ _SHARDED_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_sharded_fit_equals_single_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
-    out = tmp_path / "sharded.npz"
-    done = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(Path(__file__).parent),
-                           str(out)], env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
-    sharded = np.load(out)
+def test_sharded_fit_equals_single_device(run_on_four_devices):
+    sharded = run_on_four_devices(_SHARDED_SCRIPT, timeout=300)
     _, data, keys = _two_spheres()
     single = fit_sdfs(data, keys, _tiny_fit_config(), progress=False)  # this process: 1 device
     np.testing.assert_allclose(sharded["losses"], single.losses, rtol=1e-5, atol=1e-7)

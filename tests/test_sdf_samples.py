@@ -16,8 +16,8 @@ triangle fan can miss it.
 """
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 import numpy as np
 import open3d as o3d

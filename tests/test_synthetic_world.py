@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 import trimesh
 
+from shapegen_jax.demo import load_demo
 from shapegen_jax.geometry import transforms as T
+from shapegen_jax.runs.make_demo import QUICK, MakeDemoConfig, run
+from shapegen_jax.shapes import procedural
 from shapegen_jax.world import expert as E
 from shapegen_jax.world import scene as W
-from shapegen_jax.demo import load_demo
-from shapegen_jax.runs.make_demo import QUICK, MakeDemoConfig, run
 from shapegen_jax.world.recording import load_world
 from shapegen_jax.world.render import World
-from shapegen_jax.shapes import procedural
 
 
 @pytest.fixture(scope="module")

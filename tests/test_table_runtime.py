@@ -1,9 +1,9 @@
 """experiments/table_runtime.py: the cost model, the break-even point and a --quick run."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 

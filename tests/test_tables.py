@@ -3,9 +3,9 @@ to end with --quick (sharing one workspace, so the ablation reuses the realism r
 libraries, demos, plugs and replays)."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +14,10 @@ from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
-from shapegen_jax.world import expert as E
-from shapegen_jax.world import scene as W
 from shapegen_jax.shapes.procedural import make_shape
+from shapegen_jax.world import expert as E
+from shapegen_jax.world import predicates as P
+from shapegen_jax.world import scene as W
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK_TASKS = ["hang_mug", "pour_water"]
@@ -76,14 +77,20 @@ def test_table_realism_and_ablation_quick(workspace):
     assert sorted(realism["tasks"]) == sorted(QUICK_TASKS)
     for task in QUICK_TASKS:
         for variant in ("shapegen", "source"):
-            cell = realism["tasks"][task][variant]
-            assert cell["total"] == 1 and 0 <= cell["success"] <= 1
+            assert realism["tasks"][task][variant]["total"] == 1
     assert realism["total"]["shapegen"]["total"] == 2
     failed = 2 - realism["total"]["shapegen"]["success"]
     assert sum(realism["failure_reasons"]["shapegen"].values()) == failed
+    assert set(realism["failure_reasons"]["shapegen"]) <= set(P.REASONS)
+    assert [f["task"] for f in realism["failures"]] == [
+        t for t in QUICK_TASKS if not realism["tasks"][t]["shapegen"]["success"]]
+    # The composite draws the test shape where the ground-truth render has it, so it is
+    # much closer to the truth than the unchanged source observation (measured: 0.36 mm
+    # against 1.7 mm on the quick episodes; 0.41 against 1.84 mm on the full table).
     assert realism["fidelity_frames"] > 0
-    assert np.isfinite(realism["fidelity_chamfer_mm_mean"])
-    assert np.isfinite(realism["source_fidelity_chamfer_mm_mean"])
+    assert 0 < realism["fidelity_chamfer_mm_mean"] < realism["source_fidelity_chamfer_mm_mean"]
+    assert (realism["fidelity_foreground_chamfer_mm_mean"]
+            < realism["source_fidelity_foreground_chamfer_mm_mean"])
     assert "ShapeGen" in out.stdout and (workspace / "realism" / "table.png").is_file()
     assert json.loads((workspace / "realism" / "config.json").read_text())["eval"][
         "num_demos"] == 1
@@ -98,6 +105,9 @@ def test_table_realism_and_ablation_quick(workspace):
     # The ablation's full and source rows are the realism run's replays (shared cache).
     assert ablation["variants"]["full"] == realism["total"]["shapegen"]
     assert ablation["variants"]["source"] == realism["total"]["source"]
+    # At replay level ShapeGen changes actions only through the gripper action
+    # correction, and every row replays the same scene: w/o g.a.c. is the source replay.
+    assert ablation["per_task"]["nogac"] == ablation["per_task"]["source"]
 
 
 def test_table_bad_task_is_one_line(workspace):

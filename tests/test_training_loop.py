@@ -4,11 +4,7 @@ A toy keeps every compile in milliseconds; the SDF and warp fits run the same lo
 own tests check their losses and the end-to-end fits).
 """
 
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -142,14 +138,8 @@ _SHARDED_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_sharded_over_four_devices_equals_one_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
-    out = tmp_path / "sharded.npz"
-    done = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(Path(__file__).parent),
-                           str(out)], env=env, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-3000:]
-    sharded = np.load(out)
+def test_sharded_over_four_devices_equals_one_device(run_on_four_devices):
+    sharded = run_on_four_devices(_SHARDED_SCRIPT, timeout=120)
     data, keys = _problem(3)
     single = _train(data, keys, SCHEDULE)
     np.testing.assert_allclose(sharded["totals"], single.totals, rtol=1e-6)

@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import open3d as o3d
-import trimesh
 from scipy.spatial import cKDTree
+import trimesh
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.library.composite import RefineConfig, make_refiner

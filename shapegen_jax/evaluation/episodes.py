@@ -22,27 +22,27 @@ are not forgiven by placing the object where the method believes it is.
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 from typing import Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
 import shapegen_jax.correspondence as correspondence_package
-import shapegen_jax.evaluation as evaluation_package
-import shapegen_jax.generation as generation_package
-import shapegen_jax.geometry as geometry_package
-import shapegen_jax.library as library_package
-import shapegen_jax.world as world_package
 from shapegen_jax.correspondence import baselines
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import ConfigError
+import shapegen_jax.evaluation as evaluation_package
+import shapegen_jax.generation as generation_package
 from shapegen_jax.generation.planning import plan_episode
 from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, anchor_objects,
                                                   substitutions)
+import shapegen_jax.geometry as geometry_package
+import shapegen_jax.library as library_package
 from shapegen_jax.library import ShapeLibrary
 from shapegen_jax.utils.cache import ContentCache, content_key, source_digest
+import shapegen_jax.world as world_package
 from shapegen_jax.world import expert as E
 from shapegen_jax.world.recording import load_world
 from shapegen_jax.world.replay import ReplayObject, replay

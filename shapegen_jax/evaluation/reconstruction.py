@@ -6,8 +6,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 import open3d as o3d
-import trimesh
 from skimage import measure
+import trimesh
 
 from shapegen_jax.models.sdf import DOMAIN_PAD, SDFModelConfig
 from shapegen_jax.training.fit_sdf import evaluate_sdf

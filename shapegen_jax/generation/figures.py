@@ -7,8 +7,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import zarr
 from PIL import Image
+import zarr
 
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig

@@ -16,8 +16,8 @@ Fewer input points than N are padded by repeating points (DP3 expects exactly N)
 
 from __future__ import annotations
 
-import multiprocessing
 from concurrent.futures import Future, ProcessPoolExecutor
+import multiprocessing
 
 import fpsample
 import numpy as np

@@ -25,9 +25,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from pathlib import Path
 import shutil
 import time
-from pathlib import Path
 from typing import Sequence
 
 import jax
@@ -38,7 +38,7 @@ import trimesh
 
 from shapegen_jax.errors import CheckpointError, ConfigError
 from shapegen_jax.library.composite import (RefineConfig, make_composite_warp,
-                                            make_template_warp, to_metric, to_unit)
+                                            make_template_warp, to_metric)
 from shapegen_jax.shapes.mesh_io import Normalization
 from shapegen_jax.shapes.sample_cache import training_samples
 from shapegen_jax.shapes.samplers import SDFSampleConfig, sample_surface

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from pathlib import Path
 import resource
 import shutil
 import time
-from pathlib import Path
 
 import numpy as np
 

@@ -47,8 +47,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from pathlib import Path
+import time
 from typing import Callable, Sequence
 
 import numpy as np
@@ -57,22 +57,22 @@ from shapegen_jax.correspondence.baselines import (CPDConfig, FPFHConfig,
                                                    PreparedShape, cpd, fpfh_nn,
                                                    library_refiner, map_in_blocks,
                                                    uniform_scaling)
+from shapegen_jax.correspondence.figures import keypoint_figure
+from shapegen_jax.correspondence.metrics import (REFERENCE_SIZE, PairResult,
+                                                 balanced_accuracy, bbox_diagonal,
+                                                 pair_ground_truth, part_correct,
+                                                 per_keypoint, point_errors, summarize)
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.library.library import (LibraryConfig, PluggedShape,
                                           ShapeLibrary)
+from shapegen_jax.runs import train_library
+from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes import procedural
 from shapegen_jax.shapes.sample_cache import training_samples
 from shapegen_jax.shapes.sources import (ShapeRecord, from_path,
                                          matching_seeds, procedural_records, resolve_shapes)
 from shapegen_jax.training.fit_warp import near_surface
 from shapegen_jax.utils.config_flags import save_json
-from shapegen_jax.correspondence.figures import keypoint_figure
-from shapegen_jax.correspondence.metrics import (REFERENCE_SIZE, PairResult,
-                                                 balanced_accuracy, bbox_diagonal,
-                                                 pair_ground_truth, part_correct,
-                                                 per_keypoint, point_errors, summarize)
-from shapegen_jax.runs import train_library
-from shapegen_jax.runs.workspace import Workspace, save_config
 
 METHODS = ("shapegen", "shapegen_norefine", "uniform_scaling", "cpd", "fpfh_nn")
 PAPER_METHOD = "shapegen_paper"

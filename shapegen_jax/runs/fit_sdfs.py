@@ -11,8 +11,8 @@ speed-up of the vmapped fit over fitting the same K shapes one after another.
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 import numpy as np
 

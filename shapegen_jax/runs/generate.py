@@ -20,8 +20,8 @@ A missing default demo or library is made first (runs/inputs.py).
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import GenerationError

@@ -10,8 +10,8 @@ world/recording.py.
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 import numpy as np
 

@@ -11,8 +11,8 @@ VARIANTS); the full and source rows come from the realism run's cached replays.
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation import episodes as ep

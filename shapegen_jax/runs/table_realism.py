@@ -14,8 +14,8 @@ table_ablation.py reuses this run's full and source replays and a rerun only rep
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.episodes import EvalConfig

@@ -30,8 +30,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 from pathlib import Path
+import time
 
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import ConfigError, MissingInputError

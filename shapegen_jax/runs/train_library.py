@@ -11,16 +11,16 @@ by position, and their images on every shape) to results/train_library_<category
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
+import time
 
 import numpy as np
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.library.library import LibraryConfig, ShapeLibrary
+from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes.samplers import sample_surface
 from shapegen_jax.shapes.sources import resolve_shapes
-from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.utils.config_flags import save_json
 from shapegen_jax.visualization.figures import point_sets_figure
 

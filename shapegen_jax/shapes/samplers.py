@@ -24,8 +24,8 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
+import tempfile
 
 import numpy as np
 import trimesh

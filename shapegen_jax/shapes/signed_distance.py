@@ -67,8 +67,8 @@ import dataclasses
 
 import numpy as np
 import open3d as o3d
-import trimesh
 from scipy import ndimage
+import trimesh
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.shapes.mesh_io import clean_mesh, validate_mesh

@@ -20,9 +20,9 @@ from typing import Callable
 import chex
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh
 import numpy as np
 import optax
-from jax.sharding import Mesh
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model

@@ -21,7 +21,7 @@ own key and data: a vmapped fit equals K separate fits, a sharded fit equals a
 single-device one, and a resumed fit equals an uninterrupted one.
 
 Devices, chunks, resume and progress are `loop.train`'s: the K axis is split over a
-Mesh with a "shapes" axis (`shapes_mesh`), padded to a multiple of the device count.
+Mesh with a "shapes" axis (`loop.shapes_mesh`), padded to a multiple of the device count.
 """
 
 from __future__ import annotations
@@ -34,17 +34,15 @@ from typing import Callable
 import chex
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh
 import numpy as np
 import optax
-from jax.sharding import Mesh
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model
 from shapegen_jax.models.warp import NUM_INTERMEDIATES, WarpModelConfig, make_warp_model
 from shapegen_jax.training import loop, losses
 from shapegen_jax.training.checkpoint import fingerprint
-# Re-exported: callers build their mesh from this module.
-from shapegen_jax.training.loop import SHAPES_AXIS, shapes_mesh  # noqa: F401
 from shapegen_jax.utils.config_flags import to_dict
 
 LOSS_TERMS = ("sdf", "pw", "pp", "cov")

@@ -30,16 +30,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 from pathlib import Path
+import time
 from typing import Any, Callable, Collection, Mapping
 
 import chex
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
 from shapegen_jax.errors import ConfigError

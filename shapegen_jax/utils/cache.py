@@ -14,10 +14,10 @@ import dataclasses
 import hashlib
 import json
 import os
+from pathlib import Path
 import shutil
 import tempfile
 import types
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np

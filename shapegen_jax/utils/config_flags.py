@@ -15,9 +15,9 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
+from pathlib import Path
 import re
 import typing
-from pathlib import Path
 from typing import Any
 
 from absl import flags

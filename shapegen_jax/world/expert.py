@@ -24,8 +24,8 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from shapegen_jax.geometry import transforms as T
 from shapegen_jax.errors import ConfigError, ShapeGenError
+from shapegen_jax.geometry import transforms as T
 from shapegen_jax.geometry import se3
 from shapegen_jax.shapes.procedural import ProceduralShape
 from shapegen_jax.world import scene as W

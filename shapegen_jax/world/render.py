@@ -11,8 +11,8 @@ The robot and objects are cast only over the image box of their bounding boxes.
 
 from __future__ import annotations
 
-import dataclasses
 from collections import OrderedDict
+import dataclasses
 from typing import Mapping
 
 import numpy as np

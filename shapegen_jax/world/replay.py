@@ -45,9 +45,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+from pathlib import Path
 import time
 import weakref
-from pathlib import Path
 
 import numpy as np
 import trimesh
