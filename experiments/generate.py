@@ -3,7 +3,7 @@
     python experiments/generate.py --demo demos/hang_mug_0 --library libraries/mug \
         --out generated/hang_mug.zarr [--shapes all] [--scales 0.8,1.0,1.2]
     python experiments/generate.py                 # built-in hang_mug demo, default library
-    python experiments/generate.py --quick --out X.zarr --out_dir Y   # tiny, < 3 minutes
+    python experiments/generate.py --quick --workdir /tmp/w   # tiny, < 3 minutes
     python experiments/generate.py --nofwa ...     # ablation: no function-aware alignment
     python experiments/generate.py --nogac ...     # ablation: no gripper action correction
 

@@ -15,6 +15,7 @@ from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
 from shapegen_jax.shapes.procedural import make_shape
+from shapegen_jax.utils.cache import code_digest, import_closure
 from shapegen_jax.world import expert as E
 from shapegen_jax.world import predicates as P
 from shapegen_jax.world import scene as W
@@ -42,6 +43,25 @@ def test_eval_config_key_follows_every_field():
     assert base.key() == ep.EvalConfig().key()
     assert base.key() != ep.EvalConfig(scales=(1.0,)).key()
     assert base.key() != ep.EvalConfig(test_first_seed=12001).key()
+
+
+def test_replay_key_covers_the_code_that_decides_a_verdict(tmp_path, monkeypatch):
+    closure = {"/".join(p.parts[-2:]) for p in import_closure(*ep.VERDICT_MODULES)}
+    assert {"world/predicates.py", "world/replay.py", "geometry/transforms.py",
+            "generation/planning.py", "library/composite.py", "shapes/sources.py",
+            "correspondence/baselines.py", "demo/load.py"} <= closure
+    assert not any(p.startswith("runs/") for p in closure)
+    # A change two imports away, inside a function, changes the digest.
+    package = tmp_path / "verdictpkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "top.py").write_text("def f():\n    from verdictpkg import middle\n")
+    (package / "middle.py").write_text("from verdictpkg.bottom import g\n")
+    (package / "bottom.py").write_text("def g():\n    return 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = code_digest("verdictpkg.top")
+    (package / "bottom.py").write_text("def g():\n    return 2\n")
+    assert code_digest("verdictpkg.top") != before
 
 
 def test_table_totals_rows_over_columns():

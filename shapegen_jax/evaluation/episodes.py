@@ -29,30 +29,24 @@ from typing import Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-import shapegen_jax.correspondence as correspondence_package
 from shapegen_jax.correspondence import baselines
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import ConfigError
-import shapegen_jax.evaluation as evaluation_package
-import shapegen_jax.generation as generation_package
 from shapegen_jax.generation.planning import plan_episode
 from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, anchor_objects,
                                                   substitutions)
-import shapegen_jax.geometry as geometry_package
-import shapegen_jax.library as library_package
 from shapegen_jax.library import ShapeLibrary
-from shapegen_jax.utils.cache import ContentCache, content_key, source_digest
-import shapegen_jax.world as world_package
+from shapegen_jax.utils.cache import ContentCache, code_digest, content_key
 from shapegen_jax.world import expert as E
 from shapegen_jax.world.recording import load_world
 from shapegen_jax.world.replay import ReplayObject, replay
 
-# Every package whose code decides a replay's verdict: the world (predicates, replay),
-# generation (substitution, planning), the warps and baselines, geometry and this
-# package. The replay cache is keyed by all of their text, so a changed line anywhere in
-# them reruns the tables instead of reprinting stale verdicts.
-VERDICT_PACKAGES = (world_package, generation_package, library_package,
-                    correspondence_package, geometry_package, evaluation_package)
+# The code that decides a replay's verdict: this module and the fidelity meter, and
+# everything they import (the world, generation, the library, the baselines, geometry,
+# shapes, demo loading, ...). The replay cache is keyed by all of its text
+# (utils.cache.code_digest), so a changed line anywhere in it reruns the tables instead
+# of reprinting stale verdicts.
+VERDICT_MODULES = (__name__, "shapegen_jax.evaluation.fidelity")
 VARIANTS = ("full", "nofwa", "nogac", "source", "uniform_scaling", "cpd", "fpfh_nn")
 BASELINE_VARIANTS = ("uniform_scaling", "cpd", "fpfh_nn")
 
@@ -73,8 +67,8 @@ class EvalConfig:
         return content_key(self)
 
     def replay_key(self) -> str:
-        """Hash of the config and of VERDICT_PACKAGES: what a cached verdict depends on."""
-        return content_key(self.key(), source_digest(*VERDICT_PACKAGES))
+        """Hash of the config and of VERDICT_MODULES' code: what a verdict depends on."""
+        return content_key(self.key(), code_digest(*VERDICT_MODULES))
 
 
 @dataclasses.dataclass

@@ -5,19 +5,21 @@ An entry lives at <root>/<namespace>/<key>, where key is a hash of everything th
 entry depends on (`content_key`), so a changed input is a different entry and a stale
 one is never read. Entries are written to a temporary sibling and renamed into place, so
 an interrupted run leaves no half-written entry behind. Where code decides a cached
-result (the replay verdicts), `source_digest` puts that code's text into the key.
+result (the replay verdicts), `code_digest` puts the text of that code, and of every
+module it imports, into the key.
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import hashlib
+import importlib.util
 import json
 import os
 from pathlib import Path
 import shutil
 import tempfile
-import types
 from typing import Any, Callable
 
 import numpy as np
@@ -63,14 +65,48 @@ def content_key(*parts: Any, length: int = KEY_LENGTH) -> str:
     return digest.hexdigest()[:length]
 
 
-def source_digest(*modules: types.ModuleType) -> str:
-    """A hash of the source text of modules and packages (every .py file under a
-    package), for keys of results that the code itself decides."""
-    files: list[Path] = []
-    for module in modules:
-        path = Path(module.__file__)
-        files += sorted(path.parent.rglob("*.py")) if path.name == "__init__.py" else [path]
-    return content_key(*[str(f.name) for f in files], *[f.read_bytes() for f in files])
+def _module_file(name: str) -> Path | None:
+    """The source file of module `name`, or None when `name` is not a module (e.g. a
+    function imported with `from package.module import name`)."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        return None
+    return Path(spec.origin) if spec and spec.origin and spec.origin.endswith(".py") else None
+
+
+def import_closure(*names: str) -> list[Path]:
+    """The source files of modules `names` and of every module of their package that
+    they import, directly or through others (imports inside functions and the packages'
+    __init__ files included), sorted."""
+    package = names[0].split(".")[0]
+    files: dict[str, Path] = {}
+    todo = list(names)
+    while todo:
+        name = todo.pop()
+        if name in files:
+            continue
+        path = _module_file(name)
+        if path is None:
+            continue
+        files[name] = path
+        if "." in name:  # importing a module runs its package's __init__ first
+            todo.append(name.rsplit(".", 1)[0])
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                todo += [a.name for a in node.names if a.name.split(".")[0] == package]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and (
+                    node.module or "").split(".")[0] == package:
+                todo += [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+    return sorted(files.values())
+
+
+def code_digest(*names: str) -> str:
+    """A hash of the source text of modules `names` and of everything they import from
+    their package (import_closure): the key part of results that code decides."""
+    files = import_closure(*names)
+    return content_key(*["/".join(f.parts[-2:]) for f in files],
+                       *[f.read_bytes() for f in files])
 
 
 class ContentCache:
