@@ -3,9 +3,10 @@
     python experiments/train_library.py --category mug
 
 builds the default mug library (1 template and 5 shapes from the procedural family, as
-in the paper's Fig. "Shapes in Library"), writes it to libraries/<category>/, and writes
-metrics.json, config.json and a correspondence figure (points on the template coloured
-by position, and their images on every shape) to results/train_library_<category>/.
+in the paper's Fig. "Shapes in Library"), writes it to <workdir>/libraries/<category>/,
+and writes metrics.json, config.json and a correspondence figure (points on the template
+coloured by position, and their images on every shape) to
+<workdir>/results/train_library_<category>/.
 """
 
 from __future__ import annotations
