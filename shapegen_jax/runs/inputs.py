@@ -53,7 +53,7 @@ def library_folder(workspace: Workspace, category: str, given: str = "",
         path = Path(given)
         if not path.is_dir():  # a folder without a manifest: ShapeLibrary.load says why
             raise MissingInputError(f"{path}: library does not exist; build it with python "
-                                    f"experiments/train_library.py --category {category} "
+                                    f"experiments/train_library.py --category {category or '<category>'} "
                                     f"--out {path}")
         return path
     path = workspace.library(category)

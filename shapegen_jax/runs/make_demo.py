@@ -61,10 +61,6 @@ class MakeDemoConfig:
 QUICK = {"num_demos": 1, "width": 106, "height": 60, "time_scale": 0.15}
 
 
-def demo_path(config: MakeDemoConfig, index: int, workspace: Workspace = Workspace()) -> Path:
-    return config.demos_dir(workspace) / f"{config.task}_{index}"
-
-
 def run(config: MakeDemoConfig, workspace: Workspace = Workspace(),
         progress: bool = True) -> dict:
     """Makes config.num_demos demos of config.task. Returns metrics (paths, frames,
@@ -81,7 +77,8 @@ def run(config: MakeDemoConfig, workspace: Workspace = Workspace(),
         episode = E.run_expert(config.task, shape, rng, static_mug=static_mug,
                                time_scale=config.time_scale, jitter=config.prop_jitter)
         start = time.perf_counter()
-        out = record_episode(episode, camera, demo_path(config, i, workspace), config.fps,
+        out = record_episode(episode, camera,
+                             config.demos_dir(workspace) / f"{config.task}_{i}", config.fps,
                              extra={"config": to_dict(config), "demo_seed": config.seed + i})
         seconds += time.perf_counter() - start
         paths.append(str(out))
@@ -93,10 +90,10 @@ def run(config: MakeDemoConfig, workspace: Workspace = Workspace(),
 
 
 def make_demos(task: str, workspace: Workspace, num_demos: int = 1, seed: int = 0,
-               out_dir: str = "", progress: bool = True) -> list[Path]:
-    """<out_dir or the workspace's demos>/<task>_0 .. _{num_demos-1}, at the workspace's
-    (quick or full) settings. Returns their paths."""
-    config = MakeDemoConfig(task=task, num_demos=num_demos, seed=seed, out_dir=out_dir)
+               progress: bool = True) -> list[Path]:
+    """The workspace's demos <task>_0 .. _{num_demos-1}, at its (quick or full)
+    settings. Returns their paths."""
+    config = MakeDemoConfig(task=task, num_demos=num_demos, seed=seed)
     if workspace.quick:
         config = quick_config(config, QUICK, given=frozenset({"num_demos"}))
     return [Path(p) for p in run(config, workspace, progress)["demos"]]
