@@ -99,7 +99,7 @@ def test_eval_correspondence_quick_writes_metrics(tmp_path):
     args = [sys.executable, str(ROOT / "experiments" / "eval_correspondence.py"), "--quick",
             f"--out_dir={tmp_path}", "--categories=mug"]
     if not SHARED_KETTLES.exists():
-        args.append("--kettle_mesh_dir=")
+        args += ["--real_kettle_mesh_dir=", "--real_mug_dirs="]
     result = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((tmp_path / "metrics.json").read_text())
@@ -117,6 +117,15 @@ def test_eval_correspondence_quick_writes_metrics(tmp_path):
         assert "handle_outer_apex" in entry["per_keypoint"]["mug"]
         if SHARED_KETTLES.exists():
             assert 0 <= entry["kettle_part_transfer_acc"] <= 1
+            real = metrics["real"]["methods"][name]
+            assert real["kettle_balanced_acc"] == entry["kettle_part_transfer_acc"]
+            # 1 source x 2 library mugs; every keypoint the meshes have is scored.
+            assert real["mug_kp_err_mm_10cm_mean"] > 0
+            assert {"rim_opposite", "handle_apex"} <= set(real["mug_per_keypoint"])
+    if SHARED_KETTLES.exists():
+        assert metrics["real"]["mug"]["library"]["shapes"] == ["mimicgen_34ae0b61",
+                                                               "mimicgen_8012f52d"]
+        assert len(metrics["real"]["mug"]["sources"]) == 1
     # Even a 20-step warp lands within centimetres: a lost map is a whole mug off.
     assert metrics["methods"]["shapegen"]["kp_err_mm_mean"] < 40
     config = json.loads((tmp_path / "config.json").read_text())

@@ -45,13 +45,13 @@ from shapegen_jax.shapes.samplers import SDFSampleConfig, sample_surface
 from shapegen_jax.shapes.sources import ShapeLike, ShapeRecord, as_record
 from shapegen_jax.training.fit_sdf import (SDFFitConfig, fit_sdfs, init_sdf_params,
                                            stack_samples)
-from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, fit_warps,
-                                            init_warp_params, near_surface)
+from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, bbox_prealign,
+                                            fit_warps, init_warp_params, near_surface)
 from shapegen_jax.utils.cache import ContentCache, content_key
 from shapegen_jax.utils.config_flags import from_dict, to_dict
 
 MANIFEST = "manifest.json"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: warps carry a pre-alignment scale
 PLUG_NAMESPACE = "plugs"  # plug cache entries: <cache root>/plugs/<key>/warp.npz
 PLUG_FILE = "warp.npz"
 
@@ -260,6 +260,8 @@ class ShapeLibrary:
                            self.config.sdf.model, shape_key(self.seed, record.name)[None],
                            self.config.warp,
                            **_surface_pair(record, [self.records[0]], self.config, False),
+                           prealign_scales=bbox_prealign(_extents(record),
+                                                         [_extents(self.records[0])]),
                            checkpoint_dir=checkpoint_dir, progress=progress,
                            names=[f"{record.name}->{self.names[0]}"])
         return PluggedShape(library=self, record=record, warp_params=result.params,
@@ -380,6 +382,10 @@ class ShapeLibrary:
             shapes = manifest["shapes"]
         except (json.JSONDecodeError, KeyError, TypeError) as error:
             raise CheckpointError(f"{manifest_path}: unreadable manifest ({error})") from None
+        version = manifest.get("format_version")
+        if version != FORMAT_VERSION:
+            raise CheckpointError(f"{manifest_path}: library format {version}, this code reads "
+                                  f"{FORMAT_VERSION}; rebuild it with experiments/train_library.py")
         records = []
         for entry in shapes:
             mesh_file = path / entry["mesh"]
@@ -506,11 +512,18 @@ def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], t
     result = fit_warps(points, sdf, target_params, config.sdf.model,
                        _stack_keys(seed, [f"{template.name}->{n}" for n in names]),
                        config.warp, **_surface_pair(template, targets, config, True),
+                       prealign_scales=bbox_prealign(_extents(template),
+                                                     [_extents(r) for r in targets]),
                        checkpoint_dir=checkpoint_dir, progress=progress, names=names)
     metrics = [dict({f"warp_final_{term}": float(result.losses[k, -1, i])
                      for i, term in enumerate(LOSS_TERMS)},
                     warp_seconds=result.seconds / len(targets)) for k in range(len(targets))]
     return result.params, metrics
+
+
+def _extents(record: ShapeRecord) -> np.ndarray:
+    """Bounding-box extents [3] of a shape in its unit cube (the largest is 1)."""
+    return np.asarray(record.mesh_unit.extents, np.float64)
 
 
 def _surface_pair(source: ShapeRecord, targets: Sequence[ShapeRecord], config: LibraryConfig,

@@ -25,6 +25,12 @@ Choices the paper leaves open, and what this module does:
     starts at a pre-activation bias of 2.0 (sigmoid = 0.88); this cell has one bias
     vector and starts it at 2.0. Output kernel uniform in +-1e-5, output bias zero.
   * DIT clips the gradient reaching each step's hidden state to [-10, 10]; so does this.
+  * Pre-alignment (not in the paper). The warp first scales q per axis by a fixed
+    vector a (the "prealign" collection, 1 at init): `fit_warp.py` sets it to the ratio
+    of the target's bounding-box extents to the source's, so a mug 0.75 as tall as the
+    template starts with its rim on the template's rim, not 12 % of the cube below it.
+    The LSTM learns the rest, and the regularisers measure its displacement from a q,
+    not from q (real mugs' aspect ratios differ by up to a third; see fit_warp.py).
 
 Usage:
     model = make_warp_model(WarpModelConfig())
@@ -51,6 +57,8 @@ HIDDEN_GRADIENT_CLIP = 10.0
 FORGET_GATE_BIAS = 2.0
 # DIT's output-layer initialisation range.
 OUTPUT_INIT_SCALE = 1e-5
+# The variable collection of the fixed per-axis pre-alignment scale.
+PREALIGN = "prealign"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,7 +167,8 @@ class LSTMWarp(nn.Module):
         chex.assert_rank(points, 2)
         chex.assert_axis_dimension(points, 1, 3)
         c = self.config
-        start = 2.0 * (points - 0.5)
+        scale = self.variable(PREALIGN, "scale", jnp.ones, (3,), points.dtype).value
+        start = 2.0 * (points - 0.5) * scale
         zeros = jnp.zeros((points.shape[0], c.hidden_size), points.dtype)
         # One step module scanned S times with shared parameters: a rolled loop compiles
         # in about half the time of an unrolled one.
@@ -170,6 +179,18 @@ class LSTMWarp(nn.Module):
         every = c.steps // NUM_INTERMEDIATES
         intermediates = 0.5 * trajectory[every - 1::every] + 0.5
         return intermediates[-1], intermediates
+
+
+def with_prealign(params: dict, scale: jax.Array) -> dict:
+    """Warp params (one warp, or stacked [K, ...] with scale [K, 3]) with their
+    pre-alignment scale replaced by `scale` [3] / [K, 3]."""
+    return {**params, PREALIGN: {"scale": jnp.asarray(scale, jnp.float32)}}
+
+
+def prealigned(params: dict, points: jax.Array) -> jax.Array:
+    """The start of one warp, a(x): points [N, 3] (unit cube) scaled per axis about the
+    cube centre by the warp's pre-alignment. Returns [N, 3]."""
+    return 0.5 + (points - 0.5) * params[PREALIGN]["scale"]
 
 
 def make_warp_model(config: WarpModelConfig) -> nn.Module:

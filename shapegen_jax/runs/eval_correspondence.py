@@ -20,17 +20,10 @@ rescaled to a 10 cm object (S_j's largest extent taken as 10 cm); and the share 
 points that land on the right part (the part of the mesh face nearest the predicted
 point vs that of the GT point).
 
-Real kettles (`kettle_mesh_dir`, part directories): part-label transfer, both ways.
-The surface samples of one kettle carry the labels of their faces; each method maps
-them onto the other kettle, where the predicted label is that of the nearest face.
-Balanced accuracy: the mean over the parts (body, handle, lid, spout) of the share of
-a part's points that land on the same part. ShapeGen uses a 2-shape library of the two
-kettles (template S_0 = kettle_names[0], S_1 the other) built with the benchmark's
-library settings; for a -> b the source kettle a is plugged like a scan (its own warp
-W_a0) and mapped with the composite warp W_ab, exactly as in the procedural benchmark.
-So 1 -> 0 is refine(W_10(x), S_0) and 0 -> 1 is refine(W_01(refine(W_00'(x), S_0)),
-S_1), where the plugged W_00' is learned, not the identity. Plugging rather than
-`map_from_template` keeps both directions on the code path a real scan takes.
+Real meshes (`runs/correspondence_real.py`, flags --real_*): keypoint transfer between
+the 14 real mugs of ../shared/meshes (a library of some, the others plugged like scans)
+with geometric ground truth, and part-label transfer between the two part-labelled
+real kettles, both ways; under "real" in metrics.json.
 
 Methods: shapegen (composite warp with refinement), shapegen_norefine, uniform_scaling
 (refined onto the library's f_j), cpd, fpfh_nn; with --paper_config also
@@ -46,46 +39,25 @@ offline and reported under "libraries".
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 import time
-from typing import Callable, Sequence
 
-import numpy as np
-
-from shapegen_jax.correspondence.baselines import (CPDConfig, FPFHConfig,
-                                                   PreparedShape, cpd, fpfh_nn,
-                                                   library_refiner, map_in_blocks,
-                                                   uniform_scaling)
+from shapegen_jax.correspondence.baselines import CPDConfig, FPFHConfig, PreparedShape
 from shapegen_jax.correspondence.figures import keypoint_figure
-from shapegen_jax.correspondence.metrics import (REFERENCE_SIZE, PairResult,
-                                                 balanced_accuracy, bbox_diagonal,
+from shapegen_jax.correspondence.methods import (METHODS, PAPER_METHOD, MethodSetup,
+                                                 PaperWarpConfig, build_library, pair_methods,
+                                                 paper_library_config, warp_method)
+from shapegen_jax.correspondence.metrics import (REFERENCE_SIZE, PairResult, bbox_diagonal,
                                                  pair_ground_truth, part_correct,
                                                  per_keypoint, point_errors, summarize)
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.library.library import (LibraryConfig, PluggedShape,
-                                          ShapeLibrary)
+from shapegen_jax.library.library import LibraryConfig
 from shapegen_jax.runs import train_library
+from shapegen_jax.runs.correspondence_real import RealConfig, evaluate_real
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes import procedural
-from shapegen_jax.shapes.sample_cache import training_samples
-from shapegen_jax.shapes.sources import (ShapeRecord, from_path,
-                                         matching_seeds, procedural_records, resolve_shapes)
-from shapegen_jax.training.fit_warp import near_surface
+from shapegen_jax.shapes.sources import matching_seeds, procedural_records, resolve_shapes
 from shapegen_jax.utils.config_flags import save_json
-
-METHODS = ("shapegen", "shapegen_norefine", "uniform_scaling", "cpd", "fpfh_nn")
-PAPER_METHOD = "shapegen_paper"
-
-@dataclasses.dataclass(frozen=True)
-class PaperWarpConfig:
-    """The paper's warp training (appendix "Warping Training"), used with --paper_config."""
-
-    hidden_size: int = 512  # LSTM hidden size H (paper/DIT: 512).
-    lstm_steps: int = 8  # LSTM steps S (paper/DIT: 8).
-    batch_size: int = 8196  # samples per warp per step (paper: 8196).
-    epochs: float = 2.0  # passes over the template's near-surface grid samples (paper: 2).
-    grid_resolution: int = 256  # warp (and SDF) inputs: this grid only, no surface set.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,11 +73,7 @@ class CorrespondenceConfig:
     include_template_target: bool = True  # map onto the template S_0 as well.
     num_dense: int = 2000  # parametric GT points per pair (dense correspondence).
     methods: tuple[str, ...] = METHODS  # methods to run (shapegen_paper: see paper_config).
-    kettle_mesh_dir: str = "../shared/meshes/kettle"  # real part-labelled kettles; "": skip.
-    kettle_names: tuple[str, ...] = ("kettle_1", "kettle_4")  # the two kettles, template first.
-    kettle_up_axis: str = "y"  # up axis of the kettle files.
-    kettle_front_axis: str = "-z"  # axis of the kettle files that points to the spout.
-    kettle_num_points: int = 5000  # labelled surface points per kettle for part transfer.
+    real: RealConfig = RealConfig()  # the real-mesh benchmark (mugs, kettles).
     library: LibraryConfig = LibraryConfig()
     cpd: CPDConfig = CPDConfig()
     fpfh: FPFHConfig = FPFHConfig()
@@ -144,7 +112,9 @@ QUICK = {
     "source_first_seed": procedural.TEST_SEEDS.start,
     "include_template_target": False,
     "num_dense": 200,
-    "kettle_num_points": 600,
+    "real.kettle_num_points": 600,
+    "real.mug_library": ("mimicgen_34ae0b61", "mimicgen_8012f52d"),
+    "real.mug_max_sources": 1,
     "cpd.num_points": 300,
     "cpd.max_iterations": 20,
     "fpfh.num_points": 1000,
@@ -153,81 +123,6 @@ QUICK = {
     "paper.batch_size": 1024,
     "figure_points": 800,
 }
-
-# ----------------------------------------------------------------------------- methods
-
-# A method bound to one pair: points_a [N, 3] metres -> points on S_j [N, 3] metres.
-PairMethod = Callable[[np.ndarray], np.ndarray]
-
-
-def warp_method(plugged: PluggedShape, j: int, refine: bool = True) -> Callable:
-    """The composite warp W_aj with the baselines' signature (shape_a must be the
-    plugged shape, shape_b library shape j)."""
-
-    def method(points_a, shape_a=None, shape_b=None):
-        del shape_a, shape_b  # the warp already knows both
-        return map_in_blocks(lambda p: plugged.map_points(p, j, refine=refine), points_a)
-
-    return method
-
-
-def pair_methods(names: Sequence[str], shape_a: PreparedShape, shape_b: PreparedShape,
-                 library: ShapeLibrary, j: int, warp: Callable, warp_norefine: Callable,
-                 config: CorrespondenceConfig, paper_warp: Callable | None = None,
-                 ) -> dict[str, PairMethod]:
-    """Every requested method bound to the pair (S_a, S_j = library shape j).
-
-    warp, warp_norefine, paper_warp: the shapegen maps of the pair (signature of
-    `warp_method`)."""
-    table = {
-        "shapegen": lambda p: warp(p, shape_a, shape_b),
-        "shapegen_norefine": lambda p: warp_norefine(p, shape_a, shape_b),
-        "uniform_scaling": lambda p: uniform_scaling(p, shape_a, shape_b,
-                                                     refine_b=library_refiner(library, j)),
-        "cpd": lambda p: cpd(p, shape_a, shape_b, config.cpd),
-        "fpfh_nn": lambda p: fpfh_nn(p, shape_a, shape_b, config.fpfh),
-    }
-    if paper_warp is not None:
-        table[PAPER_METHOD] = lambda p: paper_warp(p, shape_a, shape_b)
-    unknown = [n for n in names if n not in table]
-    if unknown:
-        raise ConfigError(f"unknown correspondence method(s) {unknown}; known: "
-                          + ", ".join(list(METHODS) + [PAPER_METHOD]))
-    return {n: table[n] for n in names}
-
-
-# ----------------------------------------------------------------------------- libraries
-
-
-def paper_library_config(base: LibraryConfig, paper: PaperWarpConfig,
-                         template: ShapeRecord, sample_cache: Path | None = None) -> LibraryConfig:
-    """The library config of the paper's warps: grid-only samples at the paper's
-    resolution, H and S of DIT, batch 8196 and as many steps as `epochs` passes over
-    the template's near-surface samples take (plug warps reuse that step count: their
-    sources have about as many samples)."""
-    samples = dataclasses.replace(base.samples, grid_resolution=paper.grid_resolution,
-                                  num_surface=0)
-    data = training_samples(template.mesh_unit, samples, cache_dir=sample_cache)
-    points, _ = near_surface(data.points, data.sdf, base.warp_band)
-    steps = max(1, math.ceil(paper.epochs * len(points) / paper.batch_size))
-    model = dataclasses.replace(base.warp.model, hidden_size=paper.hidden_size,
-                                steps=paper.lstm_steps)
-    warp = dataclasses.replace(base.warp, model=model, batch_size=paper.batch_size,
-                               steps=steps, steps_per_call=min(base.warp.steps_per_call, steps))
-    return dataclasses.replace(base, samples=samples, warp=warp)
-
-
-def _build_library(records: Sequence[ShapeRecord], config: LibraryConfig, category: str,
-                   seed: int, progress: bool, cache: Path | None = None
-                   ) -> tuple[ShapeLibrary, dict]:
-    began = time.perf_counter()
-    library = ShapeLibrary.build(list(records), template=0, config=config, category=category,
-                                 seed=seed, progress=progress, sample_cache=cache)
-    info = {"shapes": library.names, "seconds_total": time.perf_counter() - began,
-            **{k: library.timings[k] for k in ("seconds_sdf", "seconds_warps")},
-            "warp_steps": config.warp.steps, "warp_hidden_size": config.warp.model.hidden_size}
-    return library, info
-
 
 # ----------------------------------------------------------------------------- procedural
 
@@ -242,13 +137,13 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
     where = config.where_of(category)
     library_records = resolve_shapes(category, config.num_library_shapes + 1,
                                      first_seed=config.library_first_seed, where=where)
-    library, info = _build_library(library_records, config.library, category, config.seed,
+    library, info = build_library(library_records, config.library, category, config.seed,
                                    progress, cache)
     paper_library = None
     if PAPER_METHOD in names:
         paper_config = paper_library_config(config.library, config.paper, library.records[0],
                                             cache)
-        paper_library, info["paper"] = _build_library(library_records, paper_config, category,
+        paper_library, info["paper"] = build_library(library_records, paper_config, category,
                                                       config.seed, progress, cache)
     sources = procedural_records(category, matching_seeds(
         category, config.num_sources, config.source_first_seed, where))
@@ -281,7 +176,7 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
             truth_parts = shape_b.part_labels(gt["truth"])
             methods = pair_methods(
                 names, shape_a, shape_b, library, j, warp_method(plugged, j),
-                warp_method(plugged, j, refine=False), config,
+                warp_method(plugged, j, refine=False), config.cpd, config.fpfh,
                 paper_warp=warp_method(paper_plugged, j) if paper_plugged else None)
             for name, method in methods.items():
                 began = time.perf_counter()
@@ -307,93 +202,6 @@ def evaluate_category(category: str, config: CorrespondenceConfig, progress: boo
                       flush=True)
     info["keypoint_names"] = keypoint_names
     return results, info, figure
-
-# ----------------------------------------------------------------------------- real kettles
-
-
-def kettle_part_transfer(config: CorrespondenceConfig, progress: bool = True,
-                         cache: Path | None = None) -> dict:
-    """Part-label transfer between the two real kettles, both ways (module docstring).
-
-    Returns {"methods": {name: {"balanced_acc", "directions": {"a->b": {balanced_acc,
-    per_part, seconds}}}}, "library": info}.
-    """
-    mesh_dir = Path(config.kettle_mesh_dir)
-    if len(config.kettle_names) != 2:
-        raise ConfigError(f"kettle_names: need exactly 2 kettles, got {config.kettle_names}")
-    records = [from_path(mesh_dir / n, up_axis=config.kettle_up_axis,
-                         front_axis=config.kettle_front_axis or None, category="kettle")
-               for n in config.kettle_names]
-    for r in records:
-        if r.part_names is None:
-            raise ConfigError(f"{r.source}: kettle part transfer needs a directory of part "
-                              "meshes (body, handle, lid, spout)")
-    part_names = list(records[0].part_names)
-    if list(records[1].part_names) != part_names:
-        raise ConfigError(f"kettles have different parts: {part_names} vs "
-                          f"{list(records[1].part_names)}")
-    names = config.method_names()
-    library, info = _build_library(records, config.library, "kettle", config.seed, progress,
-                                   cache)
-    paper_library = None
-    if PAPER_METHOD in names:
-        paper_config = paper_library_config(config.library, config.paper, library.records[0],
-                                            cache)
-        paper_library, info["paper"] = _build_library(records, paper_config, "kettle",
-                                                      config.seed, progress, cache)
-    prepared = [PreparedShape(r) for r in library.records]
-
-    # Each direction a -> b plugs kettle a as the scan and maps with W_ab, as the
-    # procedural benchmark does.
-    warps, plug_seconds = {}, {}
-    for tag, lib in (("", library), ("paper", paper_library)):
-        if lib is None:
-            continue
-        for a, b in ((0, 1), (1, 0)):
-            began = time.perf_counter()
-            plugged = lib.plug(lib.records[a], name=f"{lib.records[a].name}_scan",
-                               progress=progress, sample_cache=cache)
-            plug_seconds[tag] = plug_seconds.get(tag, 0.0) + time.perf_counter() - began
-            warps.setdefault(tag, {})[(a, b)] = (warp_method(plugged, b),
-                                                 warp_method(plugged, b, refine=False))
-    info["plug_seconds"] = plug_seconds
-
-    out: dict = {name: {"directions": {}} for name in names}
-    transfer_figure = {}
-    for a, b in ((0, 1), (1, 0)):
-        shape_a, shape_b = prepared[a], prepared[b]
-        points_unit, _ = shape_a.surface_samples(config.kettle_num_points, config.seed + a)
-        points = shape_a.record.normalization.to_metric(points_unit)
-        truth = shape_a.part_labels(points)
-        refined, unrefined = warps[""][(a, b)]
-        methods = pair_methods(names, shape_a, shape_b, library, b, refined, unrefined, config,
-                               paper_warp=warps["paper"][(a, b)][0] if "paper" in warps else None)
-        for name, method in methods.items():
-            began = time.perf_counter()
-            predicted = method(points)
-            seconds = time.perf_counter() - began
-            labels = shape_b.part_labels(predicted)
-            acc, per_part = balanced_accuracy(labels, truth, labels=range(len(part_names)))
-            key = f"{shape_a.name}->{shape_b.name}"
-            out[name]["directions"][key] = {
-                "balanced_acc": acc, "per_part": {part_names[k]: v for k, v in per_part.items()},
-                "accuracy": float(np.mean(labels == truth)), "seconds": seconds}
-            if a == 0:
-                transfer_figure[name] = (predicted, labels)
-            if progress:
-                print(f"[kettle parts] {key} {name}: balanced acc {100 * acc:.1f}%", flush=True)
-        if a == 0:
-            transfer_figure["_truth"] = (points, truth)
-    plug_of = {"shapegen": "", "shapegen_norefine": "", PAPER_METHOD: "paper"}
-    for name in names:
-        directions = out[name]["directions"].values()
-        out[name]["balanced_acc"] = float(np.mean([d["balanced_acc"] for d in directions]))
-        # The shapegen variants need the plug warps.
-        out[name]["seconds"] = (float(sum(d["seconds"] for d in directions))
-                                + plug_seconds.get(plug_of.get(name), 0.0))
-    info["part_names"] = part_names
-    return {"methods": out, "library": info, "figure": transfer_figure,
-            "shapes": prepared}
 
 # ----------------------------------------------------------------------------- the run
 
@@ -437,13 +245,12 @@ def run(config: CorrespondenceConfig, workspace: Workspace = Workspace(),
         libraries[category] = info
         if figure:
             figures.append(figure)
-    kettle = None
-    if config.kettle_mesh_dir:
-        if not Path(config.kettle_mesh_dir).is_dir():
-            raise ConfigError(f"{config.kettle_mesh_dir}: kettle mesh directory does not "
-                              "exist (pass --kettle_mesh_dir='' to skip the real kettles)")
-        kettle = kettle_part_transfer(config, progress, workspace.cache())
-        libraries["kettle_real"] = kettle["library"]
+    setup = MethodSetup(names=names, library=config.library, cpd=config.cpd,
+                        fpfh=config.fpfh, paper=config.paper, seed=config.seed)
+    real = evaluate_real(config.real, setup, progress, workspace.cache())
+    kettle = real.pop("_kettle")
+    if "_mug_figure" in real:
+        figures.append(real.pop("_mug_figure"))
 
     def plug_seconds(name: str, category: str) -> float:
         # Plugging S_a is part of what a shapegen method costs on its pairs.
@@ -453,16 +260,13 @@ def run(config: CorrespondenceConfig, workspace: Workspace = Workspace(),
     for name in names:
         mine = [r for r in results if r.method == name]
         entry = summarize(mine, sum(plug_seconds(name, c) for c in config.categories))
-        entry["kettle_part_transfer_acc"] = (kettle["methods"][name]["balanced_acc"]
-                                             if kettle else None)
+        entry["kettle_part_transfer_acc"] = real["methods"][name].get("kettle_balanced_acc")
         entry["per_category"] = {
             c: summarize([r for r in mine if r.category == c], plug_seconds(name, c))
             for c in config.categories}
         entry["per_keypoint"] = {
             c: per_keypoint([r for r in mine if r.category == c], keypoint_names[c])
             for c in config.categories}
-        if kettle:
-            entry["kettle_real"] = kettle["methods"][name]
         methods[name] = entry
     pairs = [{"category": r.category, "source": r.source, "target": r.target,
               "method": r.method, "kp_err_mm_mean": 1000.0 * float(r.kp_err.mean()),
@@ -476,6 +280,7 @@ def run(config: CorrespondenceConfig, workspace: Workspace = Workspace(),
         "categories": list(config.categories),
         "reference_size_m": REFERENCE_SIZE,
         "libraries": libraries,
+        "real": real,
         "pairs": pairs,
         "figure": figure.name,
         "seconds_total": time.perf_counter() - began,

@@ -37,7 +37,7 @@ class TrainLibraryConfig:
     mesh_dir: str = ""  # build from these mesh files / part directories instead.
     template: str = ""  # name of the template shape (file stem); "": the first one.
     up_axis: str = "z"  # up axis of the files in mesh_dir ("y" for ShapeNet).
-    front_axis: str = ""  # axis of the files that becomes +x (handle/spout), "" to keep.
+    front_axis: str = "auto"  # file axis that becomes +x (handle/spout); auto: from geometry; "": keep.
     metric_size: float = 0.0  # largest extent of mesh_dir shapes in metres; 0: category's.
     seed: int = 0  # run seed: network inits and batches.
     library: LibraryConfig = LibraryConfig()

@@ -15,6 +15,13 @@ the file's up direction and `front_axis` the file's front direction; both are ma
 a proper rotation (det +1, never a reflection). ShapeNet mugs and kettles are y-up with
 the handle (mug) or spout (kettle) toward -z: `up_axis="y", front_axis="-z"`.
 
+`front_axis="auto"` finds the front from the geometry, for scans and models that come
+with any yaw (mugs and kettles; it needs `category`): the mesh is lifted to z up and
+centred as without a front, `orientation.estimate_front` finds the azimuth of the
+handle (mug) or spout (kettle), the mesh turns about z to bring it to +x and is
+centred again. A shape too symmetric to tell its front raises MeshLoadError rather
+than guess; `ShapeInfo.front_confidence` and `front_detail` say how sure it was.
+
 Body axis. By default (`center="base"`) the xy origin is the centre of the bounding box
 of the cross-section 5% of the height above the base: handles and spouts stick out
 higher up, so near the base the section is the body alone and its centre is the body
@@ -42,6 +49,7 @@ import numpy as np
 import trimesh
 
 from shapegen_jax.errors import ConfigError, MeshLoadError
+from shapegen_jax.shapes.orientation import FrontEstimate, estimate_front
 
 # Largest bounding-box extent of a typical object of the category, in metres. Used when
 # a mesh carries no scale and no explicit `metric_size` is given.
@@ -342,26 +350,70 @@ def body_axis_xy(mesh: trimesh.Trimesh, center: str = "base") -> np.ndarray:
     return 0.5 * (points[:, :2].max(axis=0) + points[:, :2].min(axis=0))
 
 
+def _is_auto(front_axis: str | None) -> bool:
+    return isinstance(front_axis, str) and front_axis.strip().lower() == "auto"
+
+
+def _recentre(moved: trimesh.Trimesh, transform: np.ndarray, center: str) -> np.ndarray:
+    """Translates `moved` in place so its base lies on z = 0 and its body axis on
+    x = y = 0; returns `transform` [4, 4] followed by that translation."""
+    axis_xy = body_axis_xy(moved, center)
+    shift = np.eye(4)
+    shift[:3, 3] = [-axis_xy[0], -axis_xy[1], -float(moved.bounds[0, 2])]
+    moved.apply_translation(shift[:3, 3])
+    return shift @ transform
+
+
+def _canonical(mesh: trimesh.Trimesh, up_axis: str, front_axis: str | None, center: str,
+               category: str | None, source: str
+               ) -> tuple[trimesh.Trimesh, np.ndarray, FrontEstimate | None]:
+    """to_canonical_frame, plus the FrontEstimate of front_axis="auto" (else None)."""
+    auto = _is_auto(front_axis)
+    if auto and category is None:
+        raise ConfigError(f"{source}: front_axis auto needs the category (mug or kettle)")
+    transform = np.eye(4)
+    transform[:3, :3] = canonical_rotation(up_axis, None if auto else front_axis)
+    moved = mesh.copy()
+    moved.apply_transform(transform)
+    transform = _recentre(moved, transform, center)
+    if not auto:
+        return moved, transform, None
+    estimate = estimate_front(moved, category, source=source)
+    # Turn about z by -angle, about the body axis: the front's azimuth goes to 0 (+x).
+    offset = np.asarray(estimate.detail["axis_offset"], np.float64)
+    cos, sin = np.cos(estimate.angle), np.sin(estimate.angle)
+    yaw = np.eye(4)
+    yaw[:2, :2] = [[cos, sin], [-sin, cos]]
+    yaw[:2, 3] = -yaw[:2, :2] @ offset
+    moved.apply_transform(yaw)
+    if np.any(offset):
+        # The refit found the base section off the body (a handle reaching the base):
+        # the refit axis is now at x = y = 0; only the base goes to z = 0.
+        lift = np.eye(4)
+        lift[2, 3] = -float(moved.bounds[0, 2])
+        moved.apply_transform(lift)
+        return moved, lift @ yaw @ transform, estimate
+    # Re-centre: the bounding box of the base section is not yaw-invariant, so its
+    # centre moves a little with the turn.
+    return moved, _recentre(moved, yaw @ transform, center), estimate
+
+
 def to_canonical_frame(mesh: trimesh.Trimesh, up_axis: str = "y",
-                       front_axis: str | None = None,
-                       center: str = "base") -> tuple[trimesh.Trimesh, np.ndarray]:
+                       front_axis: str | None = None, center: str = "base",
+                       category: str | None = None,
+                       source: str = "<mesh>") -> tuple[trimesh.Trimesh, np.ndarray]:
     """Rotates a mesh into the canonical frame: `up_axis` -> +z, `front_axis` -> +x,
     then translates it so the base lies on z = 0 and the body axis (see
     `body_axis_xy`) on x = y = 0. Units are unchanged.
+
+    front_axis "auto" finds the front from the geometry (module docstring); it needs
+    `category` ("mug" or "kettle") and names `source` in its errors.
 
     Returns:
       mesh: the moved copy.
       transform: [4, 4] rigid transform (proper rotation) from file to canonical frame.
     """
-    rotation = canonical_rotation(up_axis, front_axis)
-    transform = np.eye(4)
-    transform[:3, :3] = rotation
-    moved = mesh.copy()
-    moved.apply_transform(transform)
-    axis_xy = body_axis_xy(moved, center)
-    shift = np.array([-axis_xy[0], -axis_xy[1], -float(moved.bounds[0, 2])])
-    moved.apply_translation(shift)
-    transform[:3, 3] = shift
+    moved, transform, _ = _canonical(mesh, up_axis, front_axis, center, category, source)
     return moved, transform
 
 
@@ -465,6 +517,10 @@ class ShapeInfo:
       metric_scale: the uniform scale in it (metres per file unit).
       face_parts: [F] int part index per face, or None for a single file.
       part_names: part names (file stems), or None.
+      front_confidence: with front_axis "auto", how sure the front is (0 to 1), else
+        None.
+      front_detail: with front_axis "auto", the JSON-able numbers behind it
+        (orientation.FrontEstimate.detail), else None.
     """
 
     source: str
@@ -472,6 +528,8 @@ class ShapeInfo:
     metric_scale: float
     face_parts: np.ndarray | None = None
     part_names: list[str] | None = None
+    front_confidence: float | None = None
+    front_detail: dict | None = None
 
 
 def load_shape(path: str | os.PathLike, up_axis: str = "z", front_axis: str | None = None,
@@ -484,9 +542,12 @@ def load_shape(path: str | os.PathLike, up_axis: str = "z", front_axis: str | No
       path: a mesh file, or a directory of part meshes (see load_part_meshes).
       up_axis: the file's up direction, e.g. "y" for ShapeNet, glTF and phone scans.
       front_axis: the file's front direction (mug handle, kettle spout), e.g. "-z" for
-        ShapeNet mugs and kettles; None keeps the smallest rotation.
+        ShapeNet mugs and kettles; None keeps the smallest rotation; "auto" finds it
+        from the geometry (needs `category`; MeshLoadError if the shape is too
+        symmetric).
       metric_size: largest bounding-box extent in metres (the `--metric_size` flag).
-      category: falls back to CATEGORY_TYPICAL_SIZE[category] without metric_size.
+      category: falls back to CATEGORY_TYPICAL_SIZE[category] without metric_size;
+        tells front_axis "auto" what to look for.
       center: "base" or "bbox", how the body axis is found (module docstring).
 
     Returns:
@@ -499,14 +560,16 @@ def load_shape(path: str | os.PathLike, up_axis: str = "z", front_axis: str | No
         mesh, face_parts, part_names = load_part_meshes(path)
     else:
         mesh = load_mesh(path)
-    canonical, rigid = to_canonical_frame(mesh, up_axis=up_axis, front_axis=front_axis,
-                                          center=center)
+    canonical, rigid, front = _canonical(mesh, up_axis, front_axis, center, category,
+                                         source=str(path))
     scale = metric_scale(canonical, metric_size=metric_size, category=category)
     canonical.apply_scale(scale)
     file_to_metric = np.diag([scale, scale, scale, 1.0]) @ rigid
     return canonical, ShapeInfo(source=str(path), file_to_metric=file_to_metric,
                                 metric_scale=scale, face_parts=face_parts,
-                                part_names=part_names)
+                                part_names=part_names,
+                                front_confidence=None if front is None else front.confidence,
+                                front_detail=None if front is None else front.detail)
 
 
 __all__ = [

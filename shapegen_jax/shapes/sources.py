@@ -65,9 +65,11 @@ def from_procedural(shape: ProceduralShape) -> ShapeRecord:
                    procedural=shape)
 
 
-def from_path(path: str | os.PathLike, up_axis: str = "z", front_axis: str | None = None,
+def from_path(path: str | os.PathLike, up_axis: str = "z", front_axis: str | None = "auto",
               metric_size: float | None = None, category: str | None = None) -> ShapeRecord:
-    """Record of a mesh file or part directory, moved to metres and the canonical frame."""
+    """Record of a mesh file or part directory, moved to metres and the canonical frame.
+    front_axis "auto" (the default) finds the handle or spout from the geometry and
+    needs the category (mesh_io.load_shape)."""
     path = Path(path)
     mesh, info = load_shape(path, up_axis=up_axis, front_axis=front_axis,
                             metric_size=metric_size, category=category)
@@ -86,7 +88,7 @@ ShapeLike = Union[ShapeRecord, ProceduralShape, trimesh.Trimesh, str, os.PathLik
 
 
 def as_record(item: ShapeLike, name: str | None = None, up_axis: str = "z",
-              front_axis: str | None = None, metric_size: float | None = None,
+              front_axis: str | None = "auto", metric_size: float | None = None,
               category: str | None = None) -> ShapeRecord:
     """Any accepted shape input as a ShapeRecord."""
     if isinstance(item, ShapeRecord):
@@ -125,7 +127,7 @@ def procedural_records(category: str, seeds: Iterable[int]) -> list[ShapeRecord]
 
 
 def resolve_shapes(category: str, num_shapes: int, first_seed: int = 0, mesh_dir: str = "",
-                   up_axis: str = "z", front_axis: str | None = None,
+                   up_axis: str = "z", front_axis: str | None = "auto",
                    metric_size: float | None = None, where: str = "") -> list[ShapeRecord]:
     """The shapes an experiment runs on: the first `num_shapes` of `mesh_dir` if given,
     else procedural members with seeds first_seed, first_seed + 1, ... (only those whose

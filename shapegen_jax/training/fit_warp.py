@@ -40,7 +40,8 @@ import optax
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model
-from shapegen_jax.models.warp import NUM_INTERMEDIATES, WarpModelConfig, make_warp_model
+from shapegen_jax.models.warp import (NUM_INTERMEDIATES, WarpModelConfig, make_warp_model,
+                                      prealigned, with_prealign)
 from shapegen_jax.training import loop, losses
 from shapegen_jax.training.checkpoint import fingerprint
 from shapegen_jax.utils.config_flags import to_dict
@@ -72,6 +73,7 @@ class WarpFitConfig:
     ramp_fraction: float = 0.05  # share of the run over which a_pw falls and a_pp rises.
     coverage_weight: float = 1.0  # weight of L_cov (not in the paper; 0 = the paper's loss).
     coverage_points: int = 1024  # surface points per side per step for L_cov.
+    prealign: bool = True  # start from the per-axis bbox scaling source -> target (not in the paper).
     steps_per_call: int = 50  # steps fused in one jitted lax.scan between progress updates.
     checkpoint_every: int = 500  # steps between orbax checkpoints (0 disables them).
 
@@ -118,6 +120,14 @@ def init_warp_params(model_config: WarpModelConfig, init_keys: jax.Array):
     return loop.stack_per_key(_jitted_init(model_config), init_keys)
 
 
+def bbox_prealign(source_extents: np.ndarray, target_extents: np.ndarray) -> np.ndarray:
+    """Per-axis scales [K, 3] that take the source's unit-cube bounding box onto each
+    target's (both centred on the cube centre): target extents [K, 3] / source extents
+    [3] or [K, 3]."""
+    return (np.asarray(target_extents, np.float64)
+            / np.asarray(source_extents, np.float64)).astype(np.float32)
+
+
 def near_surface(points: np.ndarray, sdf: np.ndarray,
                  band: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
     """The training inputs of a warp: samples with |sdf| <= band (paper: grid, 0.2).
@@ -137,6 +147,9 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
 
     def loss_fn(warp_params, batch, step):
         target_params, points = batch["target_params"], batch["points"]
+        # The scale is data, not a parameter: no gradient reaches it.
+        warp_params = with_prealign(warp_params, batch["prealign"])
+        start = prealigned(warp_params, points)
         warped, levels = warp_apply(warp_params, points)
         if config.curriculum:
             # One SDF call on all four levels: [4 B, 3] -> [4, B].
@@ -148,8 +161,9 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
         else:
             warped_sdf = sdf_apply(target_params, warped)[None]
             l_sdf = losses.sdf_consistency_loss(warped_sdf, batch["source_sdf"], config.clamp)
-        l_pw = losses.pointwise_loss(levels, points, config.pointwise_delta)
-        l_pp = losses.point_pair_loss(points, warped - points, config.pointpair_anchors,
+        # Both regularisers measure the LSTM's own motion, away from the pre-alignment.
+        l_pw = losses.pointwise_loss(levels, start, config.pointwise_delta)
+        l_pp = losses.point_pair_loss(start, warped - start, config.pointpair_anchors,
                                       config.pointpair_epsilon, config.pointpair_floor)
         a_pw, a_pp = losses.regularisation_weights(step, config.steps,
                                                    config.pointwise_weight,
@@ -171,7 +185,8 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
 def _objective(config: WarpFitConfig, sdf_model: SDFModelConfig) -> loop.Objective:
     """One warp's init, batch draw and loss (cached: it keys the compiled chunk).
 
-    data: {"target_params": one target SDF's params, "points": [N, 3], "source_sdf": [N],
+    data: {"target_params": one target SDF's params, "prealign": [3], "points": [N, 3],
+    "source_sdf": [N],
     "count": [], "source_surface": [Ns, 3], "target_surface": [Nt, 3]}; a batch is
     `batch_size` of the first `count` source rows and `coverage_points` of each surface.
     """
@@ -185,7 +200,8 @@ def _objective(config: WarpFitConfig, sdf_model: SDFModelConfig) -> loop.Objecti
                                           source_surface.shape[0])
         target_index = jax.random.randint(target_key, (config.coverage_points,), 0,
                                           target_surface.shape[0])
-        return {"target_params": data["target_params"], "points": data["points"][index],
+        return {"target_params": data["target_params"], "prealign": data["prealign"],
+                "points": data["points"][index],
                 "source_sdf": data["source_sdf"][index],
                 "source_surface": source_surface[source_index],
                 "target_surface": target_surface[target_index]}
@@ -211,6 +227,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
               sdf_model: SDFModelConfig, keys: jax.Array, config: WarpFitConfig,
               source_counts: jax.Array | None = None,
               source_surface: jax.Array | None = None, target_surface: jax.Array | None = None,
+              prealign_scales: np.ndarray | None = None,
               checkpoint_dir: Path | str | None = None, mesh: Mesh | None = None,
               progress: bool = True, names: list[str] | None = None,
               on_chunk: loop.OnChunk | None = None) -> WarpFitResult:
@@ -227,6 +244,8 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
     source_surface: [Ns, 3] (shared) or [K, Ns, 3] points on the source surface, and
     target_surface: [K, Nt, 3] points on each target's surface (unit cube of each side),
       for L_cov; needed when config.coverage_weight > 0, ignored otherwise.
+    prealign_scales: [K, 3] per-axis scale each warp starts from (`bbox_prealign`); used
+      when config.prealign, None: no scaling.
     checkpoint_dir: where orbax checkpoints go; an interrupted fit with the same inputs
       and config resumes from the latest one.
     mesh: a Mesh with a "shapes" axis to shard over; None: all local devices.
@@ -262,13 +281,18 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         source_surface = np.zeros(((num_warps,) if not shared else ()) + (1, 3), np.float32)
         target_surface = np.zeros((num_warps, 1, 3), np.float32)
 
+    scales = np.ones((num_warps, 3), np.float32)
+    if config.prealign and prealign_scales is not None:
+        scales = np.asarray(prealign_scales, np.float32)
+        chex.assert_shape(scales, (num_warps, 3))
     # Host-side slices: eager slicing of device arrays would compile one program each.
     target_sample = [np.asarray(leaf).reshape(num_warps, -1)[:, :4096]
                      for leaf in jax.tree_util.tree_leaves(target_sdf_params)]
     run_id = fingerprint(to_dict(config), to_dict(sdf_model), np.asarray(keys),
                          source_counts, source_points[..., :64, :], source_sdf[..., :64],
-                         source_surface[..., :64, :], target_surface[:, :64], *target_sample)
-    data = {"target_params": target_sdf_params, "points": source_points,
+                         source_surface[..., :64, :], target_surface[:, :64], scales,
+                         *target_sample)
+    data = {"target_params": target_sdf_params, "prealign": scales, "points": source_points,
             "source_sdf": source_sdf, "count": source_counts,
             "source_surface": source_surface, "target_surface": target_surface}
     result = loop.train(
@@ -276,7 +300,8 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         shared=("points", "source_sdf", "source_surface") if shared else (),
         checkpoint_dir=checkpoint_dir, mesh=mesh, on_chunk=on_chunk, progress=progress,
         names=names, desc=f"fit {num_warps} warp" + ("s" if num_warps > 1 else ""))
-    return WarpFitResult(params=result.params, losses=result.terms, totals=result.totals,
+    return WarpFitResult(params=with_prealign(result.params, scales), losses=result.terms,
+                         totals=result.totals,
                          seconds=result.seconds)
 
 
