@@ -10,12 +10,12 @@ import pytest
 
 from shapegen_jax.errors import CheckpointError, ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig
-from shapegen_jax.models.warp import WarpModelConfig
+from shapegen_jax.models.warp import WarpModelConfig, with_prealign
 from shapegen_jax.training import checkpoint as checkpoint_lib
 from shapegen_jax.training import losses
 from shapegen_jax.training.fit_sdf import SDFFitConfig, init_sdf_params, shape_keys
-from shapegen_jax.training.fit_warp import (WarpFitConfig, apply_warps, fit_warps,
-                                            init_warp_params)
+from shapegen_jax.training.fit_warp import (WarpFitConfig, apply_warps, bbox_prealign,
+                                            fit_warps, init_warp_params)
 
 TINY_SDF = SDFModelConfig(num_levels=4, log2_table_size=10, min_resolution=4,
                           max_resolution=32, hidden_dim=16, num_hidden_layers=1)
@@ -260,3 +260,34 @@ def test_sharded_fit_equals_single_device(run_on_four_devices):
             assert sharded[f"arr_{i}"].shape[0] == 3  # the padding warp was dropped
             np.testing.assert_allclose(sharded[f"arr_{i}"][k], np.asarray(leaf[0]),
                                        rtol=1e-5, atol=1e-6)
+
+
+# --- pre-alignment ------------------------------------------------------------------
+
+def test_prealigned_warp_starts_as_the_per_axis_scaling():
+    scale = bbox_prealign(np.array([1.0, 0.8, 0.6]), np.array([[1.0, 0.6, 0.9]]))
+    np.testing.assert_allclose(scale, [[1.0, 0.75, 1.5]], rtol=1e-6)
+    params = with_prealign(init_warp_params(TINY.model, shape_keys(0, 1)), scale)
+    points = np.random.default_rng(0).uniform(0.0, 1.0, (50, 3)).astype(np.float32)
+    warped = apply_warps(TINY.model, params, points[None])[0]
+    # The output layer starts at ~1e-5: the untrained warp is a(x), to that precision.
+    np.testing.assert_allclose(warped, 0.5 + (points - 0.5) * scale[0], atol=1e-3)
+
+
+def test_fit_carries_its_prealign_scale_and_regularises_motion_away_from_it():
+    points, sdf, counts = _sources([900])
+    scale = np.array([[1.0, 0.7, 1.3]], np.float32)
+    config = dataclasses.replace(TINY, pointwise_weight=1e6)  # the LSTM may not move
+    fitted = fit_warps(points, sdf, _targets(1), TINY_SDF, shape_keys(4, 1), config,
+                       source_counts=counts, prealign_scales=scale, progress=False)
+    np.testing.assert_array_equal(np.asarray(fitted.params["prealign"]["scale"]), scale)
+    warped = apply_warps(TINY.model, fitted.params, points[:, :200])[0]
+    # Pinned by the pointwise term, the warp stays the pre-alignment, not the identity.
+    start = 0.5 + (points[0, :200] - 0.5) * scale[0]
+    moved = np.linalg.norm(warped - start, axis=1)
+    # (Adam's steps have a fixed size whatever the weight, so "still" is ~lr x steps.)
+    assert moved.mean() < 0.01 < 0.05 < np.linalg.norm(start - points[0, :200], axis=1).mean()
+    off = dataclasses.replace(config, prealign=False)
+    plain = fit_warps(points, sdf, _targets(1), TINY_SDF, shape_keys(4, 1), off,
+                      source_counts=counts, prealign_scales=scale, progress=False)
+    np.testing.assert_array_equal(np.asarray(plain.params["prealign"]["scale"]), 1.0)

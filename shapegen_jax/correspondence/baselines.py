@@ -178,6 +178,11 @@ def sdf_refiner(sdf_model: SDFModelConfig, sdf_params, config: RefineConfig = Re
     return lambda points: map_in_blocks(refine_block, points)
 
 
+# The baselines' snap onto S_b: their maps (the identity between unit cubes, above all)
+# can land centimetres off the surface, farther than the warps' short refinement reaches.
+BASELINE_REFINE = RefineConfig(max_distance=0.25)
+
+
 def library_refiner(library, j, refine: RefineConfig | None = None) -> UnitRefiner:
     """`sdf_refiner` on shape j of a ShapeLibrary, with the library's refine config."""
     j = library.index(j)

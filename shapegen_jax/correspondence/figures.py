@@ -54,9 +54,9 @@ def keypoint_figure(rows: Sequence[dict], kettle: dict | None, num_points: int, 
         base = i * num_cols
         _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 1, projection="3d"),
                        surface_a, row["keypoints_a"], colors,
-                       f"{row['category']}: source {row['source'].name}")
+                       f"{row['category']}: source {row['source'].name[:18]}")
         _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 2, projection="3d"),
-                       surface_b, row["truth"], colors, f"GT on {row['target'].name}")
+                       surface_b, row["truth"], colors, f"GT on {row['target'].name[:18]}")
         for k, name in enumerate(methods):
             err = 1000.0 * point_errors(row["predicted"][name], row["truth"]).mean()
             _scatter_panel(fig.add_subplot(num_rows, num_cols, base + 3 + k, projection="3d"),

@@ -12,8 +12,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from shapegen_jax.correspondence.baselines import (CPDConfig, FPFHConfig, PreparedShape, cpd,
-                                                   fpfh_nn, library_refiner, map_in_blocks,
+from shapegen_jax.correspondence.baselines import (BASELINE_REFINE, CPDConfig, FPFHConfig,
+                                                   PreparedShape, cpd, fpfh_nn,
+                                                   library_refiner, map_in_blocks,
                                                    uniform_scaling)
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.library.library import LibraryConfig, PluggedShape, ShapeLibrary
@@ -62,8 +63,8 @@ def pair_methods(names: Sequence[str], shape_a: PreparedShape, shape_b: Prepared
     table = {
         "shapegen": lambda p: warp(p, shape_a, shape_b),
         "shapegen_norefine": lambda p: warp_norefine(p, shape_a, shape_b),
-        "uniform_scaling": lambda p: uniform_scaling(p, shape_a, shape_b,
-                                                     refine_b=library_refiner(library, j)),
+        "uniform_scaling": lambda p: uniform_scaling(
+            p, shape_a, shape_b, refine_b=library_refiner(library, j, BASELINE_REFINE)),
         "cpd": lambda p: cpd(p, shape_a, shape_b, cpd_config),
         "fpfh_nn": lambda p: fpfh_nn(p, shape_a, shape_b, fpfh_config),
     }

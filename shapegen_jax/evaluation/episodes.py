@@ -119,8 +119,8 @@ class BaselineMapper:
     def _map_one(self, points: np.ndarray, j: int) -> np.ndarray:
         shape_b = baselines.prepare(self.library.records[j])
         if self.method == "uniform_scaling":
-            return baselines.uniform_scaling(points, self._prepared_a, shape_b,
-                                             refine_b=baselines.library_refiner(self.library, j))
+            refine_b = baselines.library_refiner(self.library, j, baselines.BASELINE_REFINE)
+            return baselines.uniform_scaling(points, self._prepared_a, shape_b, refine_b)
         return baselines.BASELINES[self.method](points, self._prepared_a, shape_b)
 
     def map_points(self, points_a: np.ndarray, j) -> np.ndarray:

@@ -20,11 +20,17 @@ from shapegen_jax.models.warp import WarpModelConfig, make_warp_model
 
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
-    """The refinement line search (appendix "Warping Refinement"), unit-cube units."""
+    """The refinement line search (appendix "Warping Refinement"), unit-cube units.
+
+    max_distance bounds how far a point may move: a warp lands within millimetres of
+    the surface, and on real mugs with thick bottoms and handle roots a search of up to
+    0.25 (the old default) let the first crossing be another sheet's: measured on 9
+    real-mug pairs, mean keypoint error 5.25 mm with 0.25, 4.50 mm with 0.03, 4.40 mm
+    with no refinement (README, "Correspondence on real meshes")."""
 
     enabled: bool = True  # refine after each warp (off: the shapegen_norefine ablation).
     min_step: float = 1e-3  # smallest march step.
-    max_distance: float = 0.25  # no point moves farther than this.
+    max_distance: float = 0.03  # no point moves farther (a longer search jumps thin walls).
     march_steps: int = 32  # bound on the march steps before bisection.
     bisections: int = 20  # halvings of the bracket once a sign change is found.
 

@@ -56,6 +56,7 @@ RIM_SECTOR = np.radians(4.0)  # half-width of the azimuth sector of a rim keypoi
 LIP_BAND = 0.01  # rim keypoint: sector samples this share of the height below its top.
 APEX_BAND = 0.03  # handle apex: the samples this share of the body radius from the farthest.
 BOTTOM_BAND = 0.15  # a bottom hit must lie in this lowest share of the height.
+MIN_RING = 0.75  # a height has a body where rays at this share of the azimuths hit.
 NUM_SAMPLES = 200_000
 
 
@@ -90,8 +91,15 @@ def body_radius_profile(mesh: trimesh.Trimesh,
     hit = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6).astype(np.float32)))
     radius = (far - hit["t_hit"].numpy().reshape(z.shape)).astype(np.float64)
     radius = np.where(np.isfinite(radius), radius, 0.0)
-    # Heights where few rays hit (the rim plane, a foot) must not take the median to 0.
-    return heights, np.ma.median(np.ma.masked_less_equal(radius, 0.0), axis=1).filled(0.0)
+    # Where the body is not a closed ring (a handle rising over the rim, a foot) the
+    # median is not the body's: such heights take the radius of the nearest ring, so a
+    # handle above the rim still sticks out of the body.
+    ring = np.flatnonzero((radius > 0).mean(axis=1) >= MIN_RING)
+    if len(ring) == 0:
+        return heights, np.zeros(HEIGHT_BINS)
+    median = np.ma.median(np.ma.masked_less_equal(radius, 0.0), axis=1).filled(0.0)
+    nearest = ring[np.argmin(np.abs(np.arange(HEIGHT_BINS)[:, None] - ring[None]), axis=1)]
+    return heights, median[nearest]
 
 
 def _nearest_to_centroid(points: np.ndarray, index: np.ndarray) -> np.ndarray:
