@@ -66,8 +66,8 @@ class WarpFitConfig:
     curriculum_sign_weights: tuple[float, ...] = (0.0, 0.1, 0.2, 0.5)  # DIT's soft-L1 lambdas.
     pointwise_weight: float = 0.01  # a_pw after the ramp (DIT 0.005 / c, c = 1/2).
     pointwise_delta: float = 0.125  # Huber threshold of L_pw (DIT 0.25 * c).
-    pointpair_weight: float = 5.5e-3  # a_pp after the ramp, on the mean over pairs.
-    pointpair_epsilon: float = 0.5  # allowed stretch ratio in L_pp (DIT's k, scale-free).
+    pointpair_weight: float = 0.022  # a_pp after the ramp, on the mean over pairs (DIT's: 5.5e-3).
+    pointpair_epsilon: float = 0.1  # allowed stretch ratio in L_pp (DIT's k: 0.5; see losses.py).
     pointpair_anchors: int = 256  # M: the first M batch points are paired with the rest.
     pointpair_floor: float = 5e-4  # added to pair distances in L_pp (DIT 1e-3 * c).
     ramp_fraction: float = 0.05  # share of the run over which a_pw falls and a_pp rises.

@@ -37,6 +37,16 @@ to DIT's (c x L_DIT, so the same optimum; Adam ignores the overall factor) gives
     a_pp 1.09e-2 -> c x 1.09e-2 = 5.5e-3; eps = 0.5 and the sign weights are ratios
     and stay.
 
+Stiffer than DIT on real meshes. With DIT's eps = 0.5 and a_pp = 5.5e-3 the pair term
+lets a displacement field stretch by half before it charges anything, and on real mugs
+(ShapeNet, whose handles and bases differ far more than the procedural family's) the
+warps used that freedom to slide surface points tangentially, where no other term sees
+it: rim points 5 mm along the rim, a handle apex 2 cm up a D-shaped handle. Measured on
+9 real-mug pairs (3 plugged sources x a 3-mug library; README, "Correspondence on real
+meshes"), mean keypoint error at 10 cm with the old 0.25 refinement: 6.1 mm with DIT's
+constants, 5.3 with eps 0.1, 5.3 with eps 0, 4.2 with eps 0.1 and a_pp x 4 (the
+defaults; 4.0 with the 0.03 refinement), 4.3 with a_pp x 10.
+
 Every norm here is a safe norm: sqrt has an infinite derivative at 0, and the
 displacement of an identity warp (the initial one) is exactly 0.
 """
