@@ -75,9 +75,11 @@ def test_train_library_quick(tmp_path, quick_workspace):
 def test_train_library_bad_inputs(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    for args, message in [((f"--mesh_dir={empty}",), "no mesh files"),
-                          ((f"--mesh_dir={SHARED_MESHES / 'mug'}", "--template=nope",
-                            "--up_axis=y"), "template 'nope' is not among")]:
+    cases = [((f"--mesh_dir={empty}",), "no mesh files")]
+    if SHARED_MESHES.exists():
+        cases.append(((f"--mesh_dir={SHARED_MESHES / 'mug'}", "--template=nope",
+                       "--up_axis=y"), "template 'nope' is not among"))
+    for args, message in cases:
         result = subprocess.run([sys.executable, str(ROOT / "experiments" / "train_library.py"),
                                  "--quick", f"--out={tmp_path / 'lib'}",
                                  f"--out_dir={tmp_path / 'res'}", *args],
