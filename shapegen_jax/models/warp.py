@@ -30,7 +30,8 @@ Choices the paper leaves open, and what this module does:
     of the target's bounding-box extents to the source's, so a mug 0.75 as tall as the
     template starts with its rim on the template's rim, not 12 % of the cube below it.
     The LSTM learns the rest, and the regularisers measure its displacement from a q,
-    not from q (real mugs' aspect ratios differ by up to a third; see fit_warp.py).
+    not from q. Real mugs' aspect ratios differ by up to a third; measured alone, the
+    pre-alignment changed the real-mug keypoint error by nothing (README).
 
 Usage:
     model = make_warp_model(WarpModelConfig())
