@@ -79,7 +79,8 @@ def real_mug_keypoints(config: RealConfig, setup: MethodSetup, progress: bool = 
 
     Returns {"methods": {name: {kp_err_mm_10cm_mean, kp_err_mm_10cm_median,
     per_keypoint: {keypoint: mm at 10 cm}, num_pairs}}, "library": info, "sources",
-    "pairs": [{source, target, method, errors}], "figure": a keypoint_figure row}.
+    "pairs": [{source, target, method, mm_10cm: {keypoint: mm}}], "figure": a
+    keypoint_figure row}.
     """
     records = load_real_mugs(config)
     by_name = {r.name: r for r in records}
