@@ -120,9 +120,9 @@ def real_mug_keypoints(config: RealConfig, setup: MethodSetup, progress: bool = 
                               "mm_10cm": dict(zip(shared, mm.tolist()))})
                 if source is sources[0] and j == 0:
                     figure.setdefault("predicted", {})[name] = predicted
-                    figure.update(category="real mug", source=shape_a,
-                                  target=prepared[target.name], keypoints_a=queries,
-                                  truth=truth, names=shared)
+            if source is sources[0] and j == 0:
+                figure.update(category="real mug", source=shape_a, target=prepared[target.name],
+                              keypoints_a=queries, truth=truth, names=shared)
             if progress:
                 summary = " ".join(f"{p['method']}={np.mean(list(p['mm_10cm'].values())):.1f}"
                                    for p in pairs[-len(methods):])
