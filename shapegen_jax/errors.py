@@ -31,3 +31,10 @@ class GenerationError(ShapeGenError, ValueError):
 
 class MissingInputError(ShapeGenError, FileNotFoundError):
     """A demo or library folder that was asked for by path does not exist."""
+
+
+class RecordingError(ShapeGenError, ValueError):
+    """A lab recording cannot be imported as a demo: a missing or malformed file, a
+    quaternion or unit convention that contradicts the data, a robot log that does not
+    cover the camera frames, or an import check (mask overlap, depth agreement,
+    hand-eye, pose jumps, time alignment) outside its bound."""

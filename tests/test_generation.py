@@ -12,7 +12,7 @@ import trimesh
 import zarr
 
 from shapegen_jax.demo import load_demo
-from shapegen_jax.generation import (EpisodeWriter, ObjectRenderer, align_rigid, align_simple,
+from shapegen_jax.generation import (EpisodeWriter, align_rigid, align_simple,
                                      anchor_offsets, composite_frames, correct_actions,
                                      correct_actions_matrix, coverage, downsample,
                                      gripper_offsets, interpolate_alignments,
@@ -23,6 +23,7 @@ from shapegen_jax.generation.observation import SourceFrames, composite_chunks
 from shapegen_jax.generation.planning import plan_episode
 from shapegen_jax.generation.substitution import Substitution, attach_anchor, mapped_point_sets
 from shapegen_jax.geometry import se3
+from shapegen_jax.geometry.raycast import ObjectRenderer
 from shapegen_jax.runs.make_demo import make_demos
 from shapegen_jax.runs.workspace import Workspace
 

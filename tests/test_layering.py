@@ -15,7 +15,7 @@ LAYERS = (
     ("models",),
     ("training",),
     ("library",),
-    ("correspondence", "demo"),
+    ("correspondence", "demo", "ingest"),
     ("world",),
     ("generation",),
     ("evaluation",),

@@ -23,8 +23,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from shapegen_jax.generation.config import GenerationConfig
-from shapegen_jax.generation.observation import (ObjectRenderer, SourceFrames,
-                                                 composite_chunks, cropped_clouds)
+from shapegen_jax.generation.observation import (SourceFrames, composite_chunks,
+                                                 cropped_clouds)
+from shapegen_jax.geometry.raycast import ObjectRenderer
 
 FOREGROUND_HEIGHT = 0.005  # m above the table top: what counts as foreground
 

@@ -11,11 +11,12 @@ import numpy as np
 from shapegen_jax.errors import GenerationError
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig
-from shapegen_jax.generation.observation import ObjectRenderer, SourceFrames, observe_episode
+from shapegen_jax.generation.observation import SourceFrames, observe_episode
 from shapegen_jax.generation.planning import EpisodePlan, plan_episode
 from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, Substitution,
                                                   substitutions)
 from shapegen_jax.generation.writer import EpisodeWriter
+from shapegen_jax.geometry.raycast import ObjectRenderer
 
 
 def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,

@@ -23,10 +23,11 @@ import numpy as np
 
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.episodes import generate_episodes
-from shapegen_jax.generation.observation import ObjectRenderer, SourceFrames, composite_chunks
+from shapegen_jax.generation.observation import SourceFrames, composite_chunks
 from shapegen_jax.generation.planning import plan_episode
 from shapegen_jax.generation.substitution import choose_object, resolve_shapes, substitutions
 from shapegen_jax.generation.writer import EpisodeWriter
+from shapegen_jax.geometry.raycast import ObjectRenderer
 from shapegen_jax.runs.generate import GenerateConfig, substitution_inputs
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.utils.config_flags import save_json
