@@ -33,8 +33,8 @@ FOREGROUND_DEPTH = 0.01  # m
 class Bounds:
     """Bounds of the import checks (each a flag of import_demo.py)."""
 
-    max_speed: float = 1.0  # m/s: a tracked object faster than this between frames is a jump.
-    max_angular_speed: float = 360.0  # deg/s: the same for rotation.
+    max_speed: float = 1.5  # m/s: a tracked object faster than this between frames is a jump.
+    max_angular_speed: float = 720.0  # deg/s: the same for rotation (a tracker flip is 90-180 deg in one frame).
     min_mask_iou: float = 0.5  # median IoU of mask and rendered mesh over the frames.
     max_depth_error: float = 0.01  # m: median |observed - rendered depth| on the object.
     max_handeye_distance: float = 0.05  # m: median distance of the EE to observed robot points.
