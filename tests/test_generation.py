@@ -501,6 +501,30 @@ def test_generate_quick_end_to_end(tmp_path, quick_workspace):
     assert bad.returncode == 1 and "MissingInputError" in bad.stderr.strip().splitlines()[-1]
 
 
+def test_generate_on_an_imported_demo(tmp_path, quick_workspace):
+    """The built-in demo exported in the lab layout and brought back by
+    import_demo.py (its round trip) is a demo generate.py runs on, with the tiny library
+    the test above left in the workspace."""
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    imported = tmp_path / "imported_hang_mug_0"
+    done = subprocess.run([sys.executable, str(root / "import_demo.py"), "--quick",
+                           "--roundtrip", "hang_mug", "--out", str(imported),
+                           "--out_dir", str(tmp_path / "import")], cwd=quick_workspace,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    metrics = json.loads((tmp_path / "import" / "metrics.json").read_text())
+    assert metrics["imports"]["hang_mug_0"]["roundtrip"]["action_error_mm_max"] < 1.0
+    out, out_dir = tmp_path / "q.zarr", tmp_path / "results"
+    done = subprocess.run([sys.executable, str(root / "generate.py"), "--quick", "--demo",
+                           str(imported), "--out", str(out), "--out_dir", str(out_dir)],
+                          cwd=quick_workspace, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    metrics = json.loads((out_dir / "metrics.json").read_text())
+    assert metrics["episodes"] == 4 and metrics["demo"] == str(imported)
+    ends = zarr.open(str(out), mode="r")["meta/episode_ends"][:]
+    assert len(ends) == 4
+
+
 # ---------------------------------------------------------------- pour_water's anchor
 
 

@@ -340,6 +340,28 @@ def _align_time(log: lab.RobotLog, frames: _Frames, objects: dict[str, _Object],
     return offset, block, C.Check("time_alignment", residual, bound, ok, message)
 
 
+def _quat_order_hint(recording: lab.LabRecording, frames: _Frames,
+                     objects: dict[str, _Object], options: ImportOptions) -> str | None:
+    """A message when the other quaternion order makes the carried object move rigidly
+    with the gripper: the likeliest cause of a failed hand-eye or time check. None when
+    it does not help (or the files name their quaternion fields, so the order is moot)."""
+    other = next(o for o in lab.QUAT_ORDERS if o != options.quat_order)
+    alternative = dataclasses.replace(options, quat_order=other, time_offset=AUTO)
+    try:
+        robot = lab.read_robot_log(Path(recording.robot_log), other,
+                                   1.0 if options.robot_units == "m" else 0.001)
+        T_c2b = lab.read_handeye(Path(recording.handeye), other)
+        _, block, check = _align_time(robot, frames, objects, T_c2b, alternative)
+    except RecordingError:
+        return None
+    if not check.ok:
+        return None
+    return (f"{recording.robot_log}, {recording.handeye}: the unnamed quaternions are "
+            f"{other}, not {options.quat_order}: read as {other}, the carried object moves "
+            f"rigidly with the logged gripper ({block['grasp_residual_mm']:.2f} mm at "
+            f"{block['offset_s']:+.3f} s); pass --quat_order {other}")
+
+
 # ----------------------------------------------------------------------------- annotation
 
 
@@ -454,6 +476,13 @@ def import_recording(recording: lab.LabRecording, out: Path,
     failed = [c for c in found if not c.ok]
     for check in found:
         log(("FAILED " if not check.ok else "ok     ") + check.message)
+    hint = None
+    if {"handeye", "time_alignment"} & {c.name for c in failed}:
+        hint = _quat_order_hint(recording, frames, objects, options)
+    if hint:
+        found.append(C.Check("quat_order", 0.0, 0.0, False, hint))
+        failed.insert(0, found[-1])
+        log("FAILED " + hint)
     if failed and not options.warn_only:
         more = (f" [{len(failed) - 1} more failed: " + ", ".join(c.name for c in failed[1:])
                 + "]") if len(failed) > 1 else ""

@@ -115,6 +115,14 @@ def roundtrip_errors(source, imported, true_offset: float, estimated_offset: flo
     return out
 
 
+def _summary(report) -> dict:
+    """The report without its per-frame series (those stay in the demo's
+    import_report.json)."""
+    out = report.to_json()
+    out["checks"] = [{k: v for k, v in c.items() if k != "per_frame"} for c in out["checks"]]
+    return out
+
+
 def run(config: ImportDemoConfig, workspace: Workspace = Workspace(),
         progress: bool = True) -> dict:
     """Imports the recording of the flags, or runs the round trip. Returns metrics."""
@@ -129,7 +137,7 @@ def run(config: ImportDemoConfig, workspace: Workspace = Workspace(),
         start = time.perf_counter()
         report = import_recording(recording, Path(config.out), options, log)
         metrics["imports"][Path(config.out).name] = {
-            "report": report.to_json(), "seconds": time.perf_counter() - start}
+            "report": _summary(report), "seconds": time.perf_counter() - start}
         shutil.copyfile(Path(config.out) / REPORT_FIGURE, out_dir / REPORT_FIGURE)
     else:
         unknown = [t for t in config.roundtrip if t not in TASKS]
@@ -151,7 +159,7 @@ def run(config: ImportDemoConfig, workspace: Workspace = Workspace(),
             seconds = time.perf_counter() - start
             errors = roundtrip_errors(source, load_demo(target), export.time_offset,
                                       report.time["offset_s"])
-            metrics["imports"][demo_path.name] = {"report": report.to_json(),
+            metrics["imports"][demo_path.name] = {"report": _summary(report),
                                                   "roundtrip": errors, "seconds": seconds}
             log(f"round trip: pose motion error {max(o['pose_error_max'] for o in errors['objects'].values()):.2g}, "
                 f"actions {errors['action_error_mm_max']:.3g} mm, clock offset error "
