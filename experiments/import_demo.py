@@ -26,14 +26,16 @@ def main(argv):
     config, workspace = run_from_flags(import_demo.ImportDemoConfig, import_demo.QUICK)
     metrics = import_demo.run(config, workspace)
     for name, entry in metrics["imports"].items():
-        report = entry["report"]
-        line = (f"{name}: {report['num_frames']} frames -> {report['demo']}; clock offset "
-                f"{report['time']['offset_s']:+.4f} s; checks "
-                f"{'ok' if report['ok'] else 'FAILED (warn_only)'}")
-        if "roundtrip" in entry:
-            line += (f"; round trip: actions {entry['roundtrip']['action_error_mm_max']:.3g} mm, "
-                     f"offset error {entry['roundtrip']['time_offset_error_frames']:.2g} frames")
-        print(line)
+        for setting, result in (entry.items() if "report" not in entry else [("", entry)]):
+            report = result["report"]
+            line = (f"{name}{' ' + setting if setting else ''}: {report['num_frames']} frames "
+                    f"-> {report['demo']}; clock offset {report['time']['offset_s']:+.4f} s; "
+                    f"checks {'ok' if report['ok'] else 'FAILED (warn_only)'}")
+            if "roundtrip" in result:
+                errors = result["roundtrip"]
+                line += (f"; round trip: actions {errors['action_error_mm_max']:.3g} mm, offset "
+                         f"error {errors['time_offset_error_frames']:.2g} frames")
+            print(line)
     print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 

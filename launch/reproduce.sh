@@ -14,6 +14,7 @@ $py experiments/train_library.py --category mug
 $py experiments/eval_correspondence.py
 $py experiments/make_demo.py --task hang_mug --num_demos 1
 $py experiments/bench_generate.py
+$py experiments/import_demo.py
 $py experiments/train_library.py --category kettle
 $py experiments/table_realism.py
 $py experiments/table_ablation.py

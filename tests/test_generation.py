@@ -513,7 +513,10 @@ def test_generate_on_an_imported_demo(tmp_path, quick_workspace):
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     metrics = json.loads((tmp_path / "import" / "metrics.json").read_text())
-    assert metrics["imports"]["hang_mug_0"]["roundtrip"]["action_error_mm_max"] < 1.0
+    runs = metrics["imports"]["hang_mug_0"]
+    assert runs["exact"]["roundtrip"]["action_error_mm_max"] < 1.0
+    # 1 mm / 0.5 deg tracking noise and 2 ms log jitter: the clock is still found.
+    assert runs["noisy"]["roundtrip"]["time_offset_error_frames"] < 0.1
     out, out_dir = tmp_path / "q.zarr", tmp_path / "results"
     done = subprocess.run([sys.executable, str(root / "generate.py"), "--quick", "--demo",
                            str(imported), "--out", str(out), "--out_dir", str(out_dir)],

@@ -38,7 +38,7 @@ class Bounds:
     min_mask_iou: float = 0.5  # median IoU of mask and rendered mesh over the frames.
     max_depth_error: float = 0.01  # m: median |observed - rendered depth| on the object.
     max_handeye_distance: float = 0.05  # m: median distance of the EE to observed robot points.
-    max_grasp_residual: float = 3.0  # mm: carried object's spread in the gripper frame.
+    max_grasp_residual: float = 6.0  # mm: carried object's spread in the gripper frame (1 mm / 0.5 deg tracking noise reads about 2).
 
 
 @dataclasses.dataclass(frozen=True)

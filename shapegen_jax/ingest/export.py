@@ -41,6 +41,10 @@ class ExportOptions:
     mesh_yaw: float = 37.0  # degrees the scan is turned about its up axis.
     mesh_origin: tuple[float, float, float] = (0.021, -0.013, 0.008)  # m: canonical origin in the scan frame.
     handeye_format: str = "yaml"  # yaml (easy_handeye, named keys) | txt (x y z + quaternion).
+    pose_noise_mm: float = 0.0  # std of tracking noise on each ob_in_cam translation (mm, per axis).
+    pose_noise_deg: float = 0.0  # std of tracking noise on each ob_in_cam rotation (deg).
+    log_jitter_ms: float = 0.0  # std of the robot log's sampling-time jitter (ms; clipped to 0.4 periods).
+    seed: int = 0  # seed of the noise.
 
 
 def scan_frame(options: ExportOptions) -> np.ndarray:
@@ -48,6 +52,26 @@ def scan_frame(options: ExportOptions) -> np.ndarray:
     file_to_canonical = mesh_io.canonical_rotation(options.mesh_up, None)
     turn = transforms.rot_z(np.radians(options.mesh_yaw))
     return transforms.pose(file_to_canonical.T @ turn, options.mesh_origin)
+
+
+def tracking_noise(poses: np.ndarray, options: ExportOptions,
+                   rng: np.random.Generator) -> np.ndarray:
+    """poses [L, 4, 4] with a tracker's per-frame noise: a rotation of N(0, deg) about a
+    random axis (in the object frame) and N(0, mm) on each translation axis."""
+    if options.pose_noise_mm <= 0 and options.pose_noise_deg <= 0:
+        return poses
+    axes = rng.normal(size=(len(poses), 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.radians(rng.normal(0.0, options.pose_noise_deg, len(poses)))
+    k = np.zeros((len(poses), 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axes[:, 2], axes[:, 1], -axes[:, 0]
+    k = k - np.swapaxes(k, 1, 2)
+    rotation = (np.eye(3) + np.sin(angles)[:, None, None] * k
+                + (1 - np.cos(angles))[:, None, None] * k @ k)          # Rodrigues
+    noisy = poses.copy()
+    noisy[:, :3, :3] = poses[:, :3, :3] @ rotation
+    noisy[:, :3, 3] += rng.normal(0.0, options.pose_noise_mm / 1000.0, (len(poses), 3))
+    return noisy
 
 
 def export_lab(demo: SourceDemo, out: Path, options: ExportOptions = ExportOptions()
@@ -74,6 +98,7 @@ def export_lab(demo: SourceDemo, out: Path, options: ExportOptions = ExportOptio
     np.savetxt(rgbd / lab.TIMESTAMPS_FILE, frame_times, fmt="%.6f")
     shutil.copyfile(demo.root / EMPTY_DEPTH_FILE, out / EMPTY_DEPTH_FILE)
 
+    rng = np.random.default_rng(options.seed)
     to_scan = scan_frame(options)                    # canonical -> metric scan frame
     from_scan = transforms.invert(to_scan)
     unit = UNITS[options.mesh_units]
@@ -82,7 +107,8 @@ def export_lab(demo: SourceDemo, out: Path, options: ExportOptions = ExportOptio
         shutil.copytree(demo.root / MASKS_DIR / name, out / "masks" / name)
         folder = out / "poses" / name / lab.OB_IN_CAM_DIR
         folder.mkdir(parents=True)
-        for t, pose in enumerate(obj.poses @ from_scan):   # metric scan frame -> camera
+        poses = tracking_noise(obj.poses @ from_scan, options, rng)  # scan frame -> camera
+        for t, pose in enumerate(poses):
             np.savetxt(folder / f"{t:06d}.txt", pose, fmt="%.17g")
         vertices = transforms.apply(to_scan, np.asarray(obj.mesh.vertices)) / unit
         meshes[name] = out / "meshes" / f"{name}.ply"
@@ -96,6 +122,10 @@ def export_lab(demo: SourceDemo, out: Path, options: ExportOptions = ExportOptio
     robot_times = np.arange(frame_times[0] + options.time_offset - options.log_margin,
                             frame_times[-1] + options.time_offset + options.log_margin,
                             1.0 / options.robot_rate)
+    if options.log_jitter_ms > 0:
+        limit = 0.4 / options.robot_rate
+        robot_times = robot_times + np.clip(
+            rng.normal(0.0, options.log_jitter_ms / 1000.0, len(robot_times)), -limit, limit)
     poses, widths = resample(camera_log, robot_times - options.time_offset, clamp=True)
     log_path = out / "robot_log.csv"
     lab.write_robot_log(log_path, robot_times, poses, widths, options.quat_order)

@@ -25,8 +25,10 @@ from shapegen_jax.errors import RecordingError
 from shapegen_jax.geometry import se3, transforms
 from shapegen_jax.ingest.lab_layout import RobotLog
 
-# An object corner that moves more than this between frames marks the frame as carried.
+# An object corner that moves more than this per frame (over a window of +-MOTION_WINDOW
+# frames) marks the frame as carried.
 MOTION_PER_FRAME = 0.001  # m
+MOTION_WINDOW = 2
 MIN_CARRIED_FRAMES = 5
 
 _interpolate = jax.jit(se3.interpolate)
@@ -82,11 +84,21 @@ class OffsetEstimate:
 
 
 def carried_frames(object_poses_base: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """Indices of frames where the object moved since the previous frame.
-    object_poses_base: [L, 4, 4]; corners: [8, 3] in the object frame."""
+    """Indices of frames in which the object is moving. object_poses_base: [L, 4, 4];
+    corners: [8, 3] in the object frame.
+
+    Motion is the largest corner displacement across a window of 2 * MOTION_WINDOW
+    frames, so that tracking noise (which does not grow with the window) stays far below
+    real motion. The threshold is also at least 4x the 20th percentile: a demo holds its
+    objects still for more than a fifth of its frames (the approach, at least), so that
+    percentile is the noise floor."""
     points = transforms.apply_frames(object_poses_base, corners)      # [L, 8, 3]
-    moved = np.linalg.norm(np.diff(points, axis=0), axis=-1).max(-1)  # [L - 1]
-    return np.nonzero(moved > MOTION_PER_FRAME)[0] + 1
+    w = MOTION_WINDOW
+    if len(points) <= 2 * w:
+        return np.zeros(0, int)
+    moved = np.linalg.norm(points[2 * w:] - points[:-2 * w], axis=-1).max(-1)  # [L - 2w]
+    threshold = max(2 * w * MOTION_PER_FRAME, 4.0 * float(np.percentile(moved, 20)))
+    return np.nonzero(moved > threshold)[0] + w
 
 
 def grasp_residual_mm(log: RobotLog, frame_times: np.ndarray, object_poses_base: np.ndarray,
@@ -136,10 +148,19 @@ def estimate_offset(log: RobotLog, frame_times: np.ndarray,
     poses, corners = objects[name]
     period = float(np.median(np.diff(frame_times)))
     step = step or period / 4.0
-    grid = np.arange(-max_offset, max_offset + step / 2, step)
+    # Only offsets at which the log covers every carried frame: with fewer frames, a
+    # stretch where gripper and object both stand still would fit any offset.
+    lo = max(-max_offset, log.times[0] - frame_times[frames].min())
+    hi = min(max_offset, log.times[-1] - frame_times[frames].max())
+    if lo > hi:
+        raise RecordingError(
+            f"{log.source}: covers robot time [{log.times[0]:.3f}, {log.times[-1]:.3f}] s, "
+            f"which holds the carried frames (camera time {frame_times[frames].min():.3f}-"
+            f"{frame_times[frames].max():.3f} s) at no time offset within +-{max_offset} s")
+    grid = np.arange(lo, hi + step / 2, step)
     costs = grasp_residual_mm(log, frame_times, poses, corners, frames, grid)
     best = grid[int(np.argmin(costs))]
-    fine = np.linspace(best - step, best + step, 41)
+    fine = np.clip(np.linspace(best - step, best + step, 41), lo, hi)
     fine_costs = grasp_residual_mm(log, frame_times, poses, corners, frames, fine)
     k = int(np.argmin(fine_costs))
     offset = float(fine[k])

@@ -50,6 +50,9 @@ class ImportDemoConfig(ImportOptions):
     out: str = ""  # demo folder to write; with the round trip "": <workdir>/demos/imported_<demo>.
     out_dir: str = ""  # metrics.json, config.json, the report figure; "": <workdir>/results/import_demo.
     roundtrip: tuple[str, ...] = TASKS  # built-in tasks the round trip exports and imports back.
+    roundtrip_pose_noise_mm: float = 1.0  # the noisy round trip's tracking noise (mm per axis; FoundationPose-like).
+    roundtrip_pose_noise_deg: float = 0.5  # the noisy round trip's rotation noise (deg).
+    roundtrip_log_jitter_ms: float = 2.0  # the noisy round trip's robot-log sampling jitter (ms).
 
     def results_dir(self, workspace: Workspace) -> Path:
         return Path(self.out_dir) if self.out_dir else workspace.results("import_demo")
@@ -144,27 +147,37 @@ def run(config: ImportDemoConfig, workspace: Workspace = Workspace(),
         if unknown:
             raise ConfigError(f"roundtrip: unknown task '{unknown[0]}'; known: "
                               + ", ".join(TASKS))
-        export = ExportOptions()
+        settings = {
+            "exact": ExportOptions(),
+            "noisy": ExportOptions(pose_noise_mm=config.roundtrip_pose_noise_mm,
+                                   pose_noise_deg=config.roundtrip_pose_noise_deg,
+                                   log_jitter_ms=config.roundtrip_log_jitter_ms)}
         for task in config.roundtrip:
             demo_path = inputs.demo_folder(workspace, task, progress=progress)
             source = load_demo(demo_path)
-            lab_dir = Path(workspace.root, "lab", *(("quick",) if workspace.quick else ()),
-                           demo_path.name)
-            recording = export_lab(source, lab_dir, export)
-            target = Path(config.out) if config.out and len(config.roundtrip) == 1 \
-                else workspace.demos() / f"imported_{demo_path.name}"
-            log(f"--- {task}: {demo_path} -> lab layout {lab_dir} -> {target}")
-            start = time.perf_counter()
-            report = import_recording(recording, target, options, log)
-            seconds = time.perf_counter() - start
-            errors = roundtrip_errors(source, load_demo(target), export.time_offset,
-                                      report.time["offset_s"])
-            metrics["imports"][demo_path.name] = {"report": _summary(report),
-                                                  "roundtrip": errors, "seconds": seconds}
-            log(f"round trip: pose motion error {max(o['pose_error_max'] for o in errors['objects'].values()):.2g}, "
-                f"actions {errors['action_error_mm_max']:.3g} mm, clock offset error "
-                f"{errors['time_offset_error_frames']:.2g} frames; {seconds:.1f} s")
-            shutil.copyfile(target / REPORT_FIGURE, out_dir / f"{demo_path.name}_{REPORT_FIGURE}")
+            entry = metrics["imports"][demo_path.name] = {}
+            for setting, export in settings.items():
+                lab_dir = Path(workspace.root, "lab", *(("quick",) if workspace.quick else ()),
+                               f"{demo_path.name}_{setting}")
+                recording = export_lab(source, lab_dir, export)
+                target = (Path(config.out) if config.out and len(config.roundtrip) == 1
+                          else workspace.demos() / f"imported_{demo_path.name}")
+                if setting != "exact":
+                    target = target.with_name(f"{target.name}_{setting}")
+                log(f"--- {task} ({setting}): {demo_path} -> lab layout {lab_dir} -> {target}")
+                start = time.perf_counter()
+                report = import_recording(recording, target, options, log)
+                seconds = time.perf_counter() - start
+                errors = roundtrip_errors(source, load_demo(target), export.time_offset,
+                                          report.time["offset_s"])
+                entry[setting] = {"export": dataclasses.asdict(export), "report": _summary(report),
+                                  "roundtrip": errors, "seconds": seconds}
+                worst_pose = max(o["pose_error_max"] for o in errors["objects"].values())
+                log(f"round trip ({setting}): pose motion error {worst_pose:.2g}, actions "
+                    f"{errors['action_error_mm_max']:.3g} mm, clock offset error "
+                    f"{errors['time_offset_error_frames']:.2g} frames; {seconds:.1f} s")
+                shutil.copyfile(target / REPORT_FIGURE,
+                                out_dir / f"{demo_path.name}_{setting}_{REPORT_FIGURE}")
     save_json(metrics, out_dir / "metrics.json")
     save_config(config, workspace, out_dir)
     return metrics
