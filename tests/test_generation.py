@@ -24,8 +24,9 @@ from shapegen_jax.generation.planning import plan_episode
 from shapegen_jax.generation.substitution import Substitution, attach_anchor, mapped_point_sets
 from shapegen_jax.geometry import se3
 from shapegen_jax.geometry.raycast import ObjectRenderer
+from shapegen_jax.runs import generate, import_demo
 from shapegen_jax.runs.make_demo import make_demos
-from shapegen_jax.runs.workspace import Workspace
+from shapegen_jax.runs.workspace import Workspace, quick_config
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
 W, H = 160, 120
@@ -502,30 +503,21 @@ def test_generate_quick_end_to_end(tmp_path, quick_workspace):
 
 
 def test_generate_on_an_imported_demo(tmp_path, quick_workspace):
-    """The built-in demo exported in the lab layout and brought back by
-    import_demo.py (its round trip) is a demo generate.py runs on, with the tiny library
-    the test above left in the workspace."""
-    root = Path(__file__).resolve().parents[1] / "experiments"
+    """The built-in demo exported in the lab layout and brought back by import_demo's
+    round trip is a demo generate.py runs on, with the tiny library the test above left
+    in the workspace."""
+    workspace = Workspace(str(quick_workspace), quick=True)
     imported = tmp_path / "imported_hang_mug_0"
-    done = subprocess.run([sys.executable, str(root / "import_demo.py"), "--quick",
-                           "--roundtrip", "hang_mug", "--out", str(imported),
-                           "--out_dir", str(tmp_path / "import")], cwd=quick_workspace,
-                          capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
-    metrics = json.loads((tmp_path / "import" / "metrics.json").read_text())
-    runs = metrics["imports"]["hang_mug_0"]
-    assert runs["exact"]["roundtrip"]["action_error_mm_max"] < 1.0
-    # 1 mm / 0.5 deg tracking noise and 2 ms log jitter: the clock is still found.
-    assert runs["noisy"]["roundtrip"]["time_offset_error_frames"] < 0.1
-    out, out_dir = tmp_path / "q.zarr", tmp_path / "results"
-    done = subprocess.run([sys.executable, str(root / "generate.py"), "--quick", "--demo",
-                           str(imported), "--out", str(out), "--out_dir", str(out_dir)],
-                          cwd=quick_workspace, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
-    metrics = json.loads((out_dir / "metrics.json").read_text())
+    metrics = import_demo.run(import_demo.ImportDemoConfig(
+        roundtrip=("hang_mug",), roundtrip_settings=("exact",), out=str(imported),
+        out_dir=str(tmp_path / "import")), workspace, progress=False)
+    assert metrics["imports"]["hang_mug_0"]["exact"]["roundtrip"]["action_error_mm_max"] < 1.0
+    config = quick_config(generate.GenerateConfig(demo=str(imported), out=str(tmp_path / "q.zarr"),
+                                                  out_dir=str(tmp_path / "results"),
+                                                  figure=False), generate.QUICK)
+    metrics = generate.run(config, workspace)
     assert metrics["episodes"] == 4 and metrics["demo"] == str(imported)
-    ends = zarr.open(str(out), mode="r")["meta/episode_ends"][:]
-    assert len(ends) == 4
+    assert len(zarr.open(str(tmp_path / "q.zarr"), mode="r")["meta/episode_ends"][:]) == 4
 
 
 # ---------------------------------------------------------------- pour_water's anchor

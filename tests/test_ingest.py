@@ -139,6 +139,12 @@ def test_offset_estimate_recovers_a_known_shift():
     assert estimate.object == "mug" and estimate.frames > 30
     assert abs(estimate.offset - offset) < 1e-3
     assert estimate.residual_mm < 0.05
+    # Tracking noise of 1 mm per axis: the object's still frames are not taken for
+    # carried ones, and the estimate stays within a tenth of a frame.
+    noisy = objects["mug"][0].copy()
+    noisy[:, :3, 3] += RNG.normal(0, 0.001, (len(noisy), 3))
+    estimate = estimate_offset(log, frame_times, {"mug": (noisy, objects["mug"][1])}, 2.0)
+    assert abs(estimate.offset - offset) < 0.01 and 0.5 < estimate.residual_mm < 3.0
     still = {"mug": (np.tile(np.eye(4), (len(frame_times), 1, 1)), objects["mug"][1])}
     with pytest.raises(RecordingError, match="no tracked object moves"):
         estimate_offset(log, frame_times, still, max_offset=2.0)
@@ -243,18 +249,23 @@ def test_warn_only_writes_and_reports(hang_recording, tmp_path):
     load_demo(tmp_path / "demo")
 
 
-def test_stub_annotation_suggests_the_grasp(hang_recording, tmp_path):
+def test_starting_annotation_suggests_the_grasp(hang_recording, tmp_path):
     """Without --annotation, the carried object is marked gripped, its suggested
-    gripper_keypoint near the source annotation's (the same grasp)."""
+    gripper_keypoint within 2 cm of the expert's (the same grasp)."""
     recording, _ = hang_recording
     import_recording(dataclasses.replace(recording, annotation=None), tmp_path / "demo",
                      log=lambda _: None)
-    back = load_demo(tmp_path / "demo")
-    mug = back.annotation.objects["mug"]
+    mug = load_demo(tmp_path / "demo").annotation.objects["mug"]
     assert mug.gripped and mug.functionals == ()
-    import_recording(recording, tmp_path / "annotated", log=lambda _: None)
-    reference = load_demo(tmp_path / "annotated").annotation.objects["mug"].gripper_keypoint
-    assert np.linalg.norm(mug.gripper_keypoint - reference) < 0.02
+    # The expert's keypoint as clicked on the scan (mm), mapped to the imported frame:
+    # canonical pose T = P_scan · F^-1, so F = T^-1 · P_scan.
+    clicked = 0.001 * np.asarray(json.loads(recording.annotation.read_text())
+                                 ["objects"]["mug"]["gripper_keypoint"][0])
+    scan_pose = np.loadtxt(recording.poses / "mug" / "ob_in_cam" / "000000.txt")
+    canonical_pose = load_demo(tmp_path / "demo").objects["mug"].poses[0]
+    to_canonical = np.linalg.inv(canonical_pose) @ scan_pose
+    expert = transforms.apply(to_canonical, clicked[None])[0]
+    assert np.linalg.norm(mug.gripper_keypoint - expert) < 0.02
 
 
 def test_bad_options_and_outputs(hang_recording, tmp_path):

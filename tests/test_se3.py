@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from shapegen_jax.geometry import se3
+from shapegen_jax.geometry import se3, transforms
 
 
 def _random_poses(num, seed=0):
@@ -60,3 +60,22 @@ def test_rigidity_error_flags_scaled_and_nan_matrices():
     scaled[1, 0, 0] = np.nan
     error = np.asarray(se3.rigidity_error(scaled))
     assert error[0] > 0.1 and not np.isfinite(error[1])
+
+
+def test_numpy_twins_equal_the_jnp_functions():
+    """geometry/transforms.py's float64 quaternion, slerp and interpolate (host code:
+    the recording importer) agree with se3's jnp versions to float32 precision."""
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(50, 4))
+    q[0] = [0.0, 1.0, 0.0, 0.0]                                # a half turn
+    rotations = transforms.quaternion_to_matrix(q)
+    np.testing.assert_allclose(rotations, np.asarray(se3.quaternion_to_matrix(q)), atol=1e-6)
+    np.testing.assert_allclose(transforms.matrix_to_quaternion(rotations),
+                               np.asarray(se3.matrix_to_quaternion(rotations)), atol=1e-5)
+    a, b = np.tile(np.eye(4), (50, 1, 1)), np.tile(np.eye(4), (50, 1, 1))
+    a[:, :3, :3], b[:, :3, :3] = rotations, rotations[::-1]
+    a[:, :3, 3], b[:, :3, 3] = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    weight = rng.uniform(size=50)
+    np.testing.assert_allclose(transforms.interpolate(a, b, weight),
+                               np.asarray(se3.interpolate(a, b, weight)), atol=1e-5)
+    np.testing.assert_allclose(transforms.interpolate(a, b, np.zeros(50)), a, atol=1e-12)

@@ -236,10 +236,14 @@ def _load_object(name: str, recording: lab.LabRecording, frames: _Frames, T_c2b:
     # the mask at the first pose.
     K, H, W = frames.intrinsics, frames.depth.shape[1], frames.depth.shape[2]
     if options.mesh_units == AUTO:
+        # The mesh scaled by f at pose (R, t) covers the pixels of the unscaled mesh at
+        # (R, t / f), so one renderer serves every unit.
+        renderer = ObjectRenderer(raw, K, W, H)
         overlaps = {}
         for unit, factor in UNITS.items():
-            scaled = trimesh.Trimesh(np.asarray(raw.vertices) * factor, raw.faces, process=False)
-            overlaps[unit] = _iou(ObjectRenderer(scaled, K, W, H), file_poses[0], masks[0])
+            pose = file_poses[0].copy()
+            pose[:3, 3] /= factor
+            overlaps[unit] = _iou(renderer, pose, masks[0])
         units = max(overlaps, key=overlaps.get)
         conventions["mesh_units"] = {"value": units, "how": "auto: mask IoU at frame 0 "
                                      + ", ".join(f"{u} {v:.2f}" for u, v in overlaps.items())}

@@ -42,7 +42,7 @@ import numpy as np
 import yaml
 
 from shapegen_jax.errors import RecordingError
-from shapegen_jax.geometry import se3, transforms
+from shapegen_jax.geometry import transforms
 
 QUAT_ORDERS = ("wxyz", "xyzw")
 CAM_K_FILE = "cam_K.txt"
@@ -63,13 +63,13 @@ def quaternion_to_rotation(quaternion: np.ndarray, order: str) -> np.ndarray:
     _check_order(order)
     q = np.asarray(quaternion, np.float64)
     wxyz = q if order == "wxyz" else np.concatenate([q[..., 3:], q[..., :3]], -1)
-    return np.asarray(se3.quaternion_to_matrix(wxyz), np.float64)
+    return transforms.quaternion_to_matrix(wxyz)
 
 
 def rotation_to_quaternion(rotation: np.ndarray, order: str) -> np.ndarray:
     """[..., 3, 3] -> unit quaternions [..., 4] in `order` (w >= 0), float64."""
     _check_order(order)
-    q = np.asarray(se3.matrix_to_quaternion(np.asarray(rotation)), np.float64)
+    q = transforms.matrix_to_quaternion(rotation)
     return q if order == "wxyz" else np.concatenate([q[..., 1:], q[..., :1]], -1)
 
 

@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import numpy as np
 
 from shapegen_jax.errors import RecordingError
-from shapegen_jax.geometry import se3, transforms
+from shapegen_jax.geometry import transforms
 from shapegen_jax.ingest.lab_layout import RobotLog
 
 # An object corner that moves more than this per frame (over a window of +-MOTION_WINDOW
@@ -30,9 +29,6 @@ from shapegen_jax.ingest.lab_layout import RobotLog
 MOTION_PER_FRAME = 0.001  # m
 MOTION_WINDOW = 2
 MIN_CARRIED_FRAMES = 5
-
-_interpolate = jax.jit(se3.interpolate)
-
 
 def _bracket(log: RobotLog, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Indices i0, i1 [...] and weights w [...] with times between log.times[i0] and
@@ -59,7 +55,7 @@ def resample(log: RobotLog, times: np.ndarray, clamp: bool = False
             f"but the camera frames need [{times.min():.3f}, {times.max():.3f}] s (robot "
             "clock = camera clock + time offset): the log is too short or the offset wrong")
     i0, i1, weight = _bracket(log, times)
-    poses = np.asarray(_interpolate(log.poses[i0], log.poses[i1], weight), np.float64)
+    poses = transforms.interpolate(log.poses[i0], log.poses[i1], weight)
     widths = (1.0 - weight) * log.widths[i0] + weight * log.widths[i1]
     return poses, widths
 

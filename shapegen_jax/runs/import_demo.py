@@ -50,6 +50,7 @@ class ImportDemoConfig(ImportOptions):
     out: str = ""  # demo folder to write; with the round trip "": <workdir>/demos/imported_<demo>.
     out_dir: str = ""  # metrics.json, config.json, the report figure; "": <workdir>/results/import_demo.
     roundtrip: tuple[str, ...] = TASKS  # built-in tasks the round trip exports and imports back.
+    roundtrip_settings: tuple[str, ...] = ("exact", "noisy")  # exact: the lab files carry the demo unchanged; noisy: with the noise below.
     roundtrip_pose_noise_mm: float = 1.0  # the noisy round trip's tracking noise (mm per axis; FoundationPose-like).
     roundtrip_pose_noise_deg: float = 0.5  # the noisy round trip's rotation noise (deg).
     roundtrip_log_jitter_ms: float = 2.0  # the noisy round trip's robot-log sampling jitter (ms).
@@ -152,6 +153,10 @@ def run(config: ImportDemoConfig, workspace: Workspace = Workspace(),
             "noisy": ExportOptions(pose_noise_mm=config.roundtrip_pose_noise_mm,
                                    pose_noise_deg=config.roundtrip_pose_noise_deg,
                                    log_jitter_ms=config.roundtrip_log_jitter_ms)}
+        unknown = [s for s in config.roundtrip_settings if s not in settings]
+        if unknown:
+            raise ConfigError(f"roundtrip_settings: unknown '{unknown[0]}'; use exact, noisy")
+        settings = {name: settings[name] for name in config.roundtrip_settings}
         for task in config.roundtrip:
             demo_path = inputs.demo_folder(workspace, task, progress=progress)
             source = load_demo(demo_path)
