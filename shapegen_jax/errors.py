@@ -38,3 +38,9 @@ class RecordingError(ShapeGenError, ValueError):
     quaternion or unit convention that contradicts the data, a robot log that does not
     cover the camera frames, or an import check (mask overlap, depth agreement,
     hand-eye, pose jumps, time alignment) outside its bound."""
+
+
+class DatasetError(ShapeGenError, ValueError):
+    """A policy dataset (a DP3/ManiFlow zarr) or a policy checkpoint cannot be used:
+    missing keys, lengths that disagree with meta/episode_ends, NaN, a state or action
+    width the policy was not trained on, or a checkpoint of another config."""

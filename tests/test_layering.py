@@ -18,6 +18,7 @@ LAYERS = (
     ("correspondence", "demo", "ingest"),
     ("world",),
     ("generation",),
+    ("policy",),
     ("evaluation",),
     ("runs",),
 )

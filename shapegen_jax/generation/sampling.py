@@ -37,6 +37,7 @@ def _fps(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray
     # kd-tree height: measured for N = 8192, 7 is fastest on 30k-200k inputs, 5 on the
     # ~12-16k voxel candidates (26 vs 35 ms; 3 takes 58 ms).
     height = 5 if len(points) < 3 * count else 7
+    height = min(height, int(np.log2(len(points))))  # the kd-line needs 2^h <= points
     start = int(rng.integers(0, len(points)))
     return points[fpsample.bucket_fps_kdline_sampling(points, count, h=height,
                                                       start_idx=start)]

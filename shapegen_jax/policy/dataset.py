@@ -1,0 +1,171 @@
+"""The policy's training data: DP3/ManiFlow zarrs (generation/writer.py's layout) read
+into memory, each frame's cloud cut to the policy's N_pol points once, and sequence
+windows with DP3's sampler semantics as precomputed index arrays.
+
+    episodes = load_episodes(["generated/hang_mug_0.zarr"], ObservationConfig(128))
+    windows = window_indices(episodes.episode_ends, horizon=16, pad_before=1, pad_after=7)
+    points = episodes.points[windows[:, :2]]        # [W, To, N_pol, 3]
+    actions = episodes.action[windows]              # [W, Tp, A]
+
+Observation processing (the same for training data and closed-loop rollouts):
+  1. workspace crop above the table: points lower than `crop_margin` above the table top
+     (z = 0 in the base frame) are dropped. About 92% of a generated frame's 8192 points
+     lie within 5 mm of the table, which would leave a policy of 128 points a handful on
+     the mug, gripper and rack (DP3's and ManiFlow's users crop it too);
+  2. farthest-point sampling to N_pol points (generation/sampling.py; fewer points are
+     padded by repeating).
+Step 2 is done once per stored frame at load time and cached by content.
+
+Sampler (DP3's SequenceSampler): an episode of L frames yields windows starting at
+-pad_before .. L - horizon + pad_after (inclusive); a window's slots before the episode
+repeat its first frame and slots after it its last. With To = 2 and n_action_steps = 8
+DP3 sets pad_before = To - 1 and pad_after = n_action_steps - 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import zarr
+
+from shapegen_jax.errors import DatasetError
+from shapegen_jax.generation import sampling
+from shapegen_jax.utils.cache import ContentCache, content_key
+
+POINTS_KEY, STATE_KEY, ACTION_KEY = "data/point_cloud", "data/state", "data/action"
+ENDS_KEY = "meta/episode_ends"
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservationConfig:
+    """What the policy sees of a stored cloud."""
+
+    num_points: int = 128  # N_pol points per frame (paper: 8192; CPU default 128).
+    crop_margin: float = 0.005  # m above the table top below which points are dropped (0: no crop).
+    method: str = "fps"  # downsampling to N_pol: fps | voxel_fps | random (generation/sampling.py).
+
+
+@dataclasses.dataclass
+class Episodes:
+    """Frames of one or more zarrs, concatenated.
+
+    Attributes:
+      points: [T, N_pol, 3] float32, base frame.
+      state: [T, S] float32.
+      action: [T, A] float32.
+      episode_ends: [E] int64 cumulative frame counts.
+      sources: the zarr of each episode.
+    """
+
+    points: np.ndarray
+    state: np.ndarray
+    action: np.ndarray
+    episode_ends: np.ndarray
+    sources: list[str]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
+
+
+def read_zarr(path: str | Path) -> tuple[zarr.Array, np.ndarray, np.ndarray, np.ndarray]:
+    """The zarr at `path`, validated: (point_cloud array (lazy) [T, N, 3], state [T, S],
+    action [T, A], episode_ends [E]). DatasetError names the file and field."""
+    path = Path(path)
+    if not (path / ".zgroup").is_file():
+        raise DatasetError(f"{path}: not a zarr group (no .zgroup)")
+    root = zarr.open_group(str(path), mode="r")
+    for key in (POINTS_KEY, STATE_KEY, ACTION_KEY, ENDS_KEY):
+        if key not in root:
+            raise DatasetError(f"{path}: {key}: missing")
+    points, state, action = root[POINTS_KEY], root[STATE_KEY][:], root[ACTION_KEY][:]
+    ends = np.asarray(root[ENDS_KEY][:], np.int64)
+    if points.ndim != 3 or points.shape[2] != 3:
+        raise DatasetError(f"{path}: {POINTS_KEY}: shape {list(points.shape)}, expected "
+                           "[T, N, 3]")
+    total = points.shape[0]
+    for key, array in ((STATE_KEY, state), (ACTION_KEY, action)):
+        if array.ndim != 2 or array.shape[0] != total:
+            raise DatasetError(f"{path}: {key}: shape {list(array.shape)}, expected [{total}, D]")
+        bad = ~np.isfinite(array).all(1)
+        if bad.any():
+            raise DatasetError(f"{path}: {key}: frame {int(np.argmax(bad))} contains NaN or inf")
+    if ends.ndim != 1 or len(ends) == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+        raise DatasetError(f"{path}: {ENDS_KEY}: must be strictly increasing positive frame "
+                           f"counts, got {ends[:5].tolist()}...")
+    if ends[-1] != total:
+        raise DatasetError(f"{path}: {ENDS_KEY}: ends at {int(ends[-1])} frames, but "
+                           f"{POINTS_KEY} has {total}")
+    return points, state.astype(np.float32), action.astype(np.float32), ends
+
+
+def policy_points(clouds: np.ndarray, config: ObservationConfig, seed: int = 0) -> np.ndarray:
+    """Observation processing (module docstring): clouds [T, M, 3] base frame ->
+    [T, N_pol, 3] float32."""
+    out = np.empty((len(clouds), config.num_points, 3), np.float32)
+    for t, cloud in enumerate(clouds):
+        kept = cloud[cloud[:, 2] > config.crop_margin] if config.crop_margin > 0 else cloud
+        out[t] = sampling.downsample(kept, config.num_points, config.method, seed=seed + t)
+    return out
+
+
+def _processed_points(path: Path, points: zarr.Array, state: np.ndarray,
+                      config: ObservationConfig, cache_dir: Path | None) -> np.ndarray:
+    def compute() -> np.ndarray:
+        return np.concatenate([policy_points(points[i:i + 256], config, seed=i)
+                               for i in range(0, points.shape[0], 256)])
+
+    if cache_dir is None:
+        return compute()
+    # Keyed by content: the states identify the episodes, the first and last clouds the
+    # observations, so a regenerated zarr at the same path is processed again.
+    key = content_key(config, state, points.shape, points[0], points[points.shape[0] - 1])
+    entry, _ = ContentCache(cache_dir, "policy_points").file(
+        key, ".npy", lambda target: np.save(target, compute()))
+    return np.load(entry)
+
+
+def load_episodes(paths: Sequence[str | Path], config: ObservationConfig,
+                  cache_dir: Path | None = None) -> Episodes:
+    """The zarrs at `paths` in memory, clouds processed to N_pol points (cached under
+    cache_dir/policy_points when given). All must share state and action widths."""
+    if not paths:
+        raise DatasetError("policy data: no zarr given")
+    parts, widths = [], None
+    for path in paths:
+        points, state, action, ends = read_zarr(path)
+        if widths is None:
+            widths = (state.shape[1], action.shape[1], Path(path))
+        elif (state.shape[1], action.shape[1]) != widths[:2]:
+            raise DatasetError(f"{path}: state/action widths {state.shape[1]}/{action.shape[1]} "
+                               f"differ from {widths[2]}'s {widths[0]}/{widths[1]}")
+        parts.append((_processed_points(Path(path), points, state, config, cache_dir),
+                      state, action, ends, str(path)))
+    offsets = np.cumsum([0] + [len(p[1]) for p in parts])[:-1]
+    return Episodes(points=np.concatenate([p[0] for p in parts]),
+                    state=np.concatenate([p[1] for p in parts]),
+                    action=np.concatenate([p[2] for p in parts]),
+                    episode_ends=np.concatenate([p[3] + o for p, o in zip(parts, offsets)]),
+                    sources=[p[4] for p in parts for _ in p[3]])
+
+
+def window_indices(episode_ends: np.ndarray, horizon: int, pad_before: int,
+                   pad_after: int) -> np.ndarray:
+    """DP3's sequence windows (module docstring) as global frame indices [W, horizon]
+    int32, edge frames repeated in padded slots."""
+    windows = []
+    start = 0
+    for end in np.asarray(episode_ends, np.int64):
+        length = int(end - start)
+        first = np.arange(-pad_before, length - horizon + pad_after + 1)
+        if len(first):
+            slots = np.clip(first[:, None] + np.arange(horizon)[None], 0, length - 1)
+            windows.append(slots + start)
+        start = int(end)
+    if not windows:
+        raise DatasetError(f"policy data: no episode is long enough for a window of "
+                           f"{horizon} frames (pad {pad_before} + {pad_after})")
+    return np.concatenate(windows).astype(np.int32)

@@ -1,0 +1,195 @@
+"""The policy's pieces: DP3's sampler semantics, the normaliser, the zarr reader's errors,
+the flow network, and population training (vmapped equals separate runs)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import zarr
+
+from shapegen_jax.errors import DatasetError
+from shapegen_jax.generation.writer import EpisodeWriter
+from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
+from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, policy_points,
+                                         read_zarr, window_indices)
+from shapegen_jax.policy.inference import Policy, predict_chunks
+from shapegen_jax.policy.normalizer import LinearNormalizer
+from shapegen_jax.training.fit_policy import (PolicyData, PolicyFitConfig, fit_policies,
+                                              policy_objective, stack_population)
+
+TINY_MODEL = PolicyModelConfig(width=32, depth=1, heads=2, state_width=16)
+TINY_FIT = PolicyFitConfig(steps=6, steps_per_call=3, batch_size=8, warmup_steps=2,
+                           obs_horizon=2, horizon=4, n_action_steps=2, model=TINY_MODEL)
+
+
+def dp3_windows(episode_ends, sequence_length, pad_before, pad_after):
+    """DP3's create_indices + sample_sequence, written out as DP3 does (buffer and sample
+    ranges, then edge padding), to compare with window_indices."""
+    out = []
+    start = 0
+    for end in episode_ends:
+        length = end - start
+        for idx in range(-pad_before, length - sequence_length + pad_after + 1):
+            buffer_start = max(idx, 0) + start
+            buffer_end = min(idx + sequence_length, length) + start
+            sample_start = buffer_start - (idx + start)
+            sample_end = sample_start + (buffer_end - buffer_start)
+            frames = list(range(buffer_start, buffer_end))
+            window = [frames[0]] * sample_start + frames \
+                + [frames[-1]] * (sequence_length - sample_end)
+            out.append(window)
+        start = end
+    return np.array(out)
+
+
+@pytest.mark.parametrize("pad", [(1, 7), (0, 0), (3, 2)])
+def test_windows_match_dp3_sampler(pad):
+    ends = np.array([20, 23, 60])
+    ours = window_indices(ends, 16, *pad)
+    np.testing.assert_array_equal(ours, dp3_windows(ends, 16, *pad))
+    # Every window stays inside its episode.
+    episode = np.searchsorted(ends, ours, side="right")
+    assert np.all(episode == episode[:, :1])
+    with pytest.raises(DatasetError, match="no episode is long enough"):
+        window_indices(np.array([3]), 16, 0, 0)
+
+
+def test_normalizer_round_trip_and_flat_dims():
+    rng = np.random.default_rng(0)
+    data = rng.normal(size=(100, 4)) * [1, 5, 0, 0.1] + [0, 2, 0.04, -3]
+    normalizer = LinearNormalizer.fit(data)
+    y = normalizer.normalize(data)
+    np.testing.assert_allclose(y[:, [0, 1, 3]].min(0), -1, atol=1e-6)
+    np.testing.assert_allclose(y[:, [0, 1, 3]].max(0), 1, atol=1e-6)
+    np.testing.assert_allclose(y[:, 2], 0.0, atol=1e-7)        # constant: shifted, not scaled
+    np.testing.assert_allclose(normalizer.unnormalize(y), data, atol=1e-5)
+    again = LinearNormalizer.from_json(normalizer.to_json())
+    np.testing.assert_array_equal(again.scale, normalizer.scale)
+    with pytest.raises(DatasetError, match="ckpt: needs 'scale' and 'offset'"):
+        LinearNormalizer.from_json({"scale": [1.0]}, "ckpt")
+
+
+def write_zarr(path, lengths, num_points=64, seed=0):
+    rng = np.random.default_rng(seed)
+    writer = EpisodeWriter(path, num_points=num_points)
+    for length in lengths:
+        poses = np.tile(np.eye(4), (length, 1, 1))
+        poses[:, :3, 3] = rng.normal(size=(length, 3)) * 0.1
+        points = rng.uniform([-0.2, -0.2, -0.01], [0.2, 0.2, 0.2], (length, num_points, 3))
+        writer.add_episode(points.astype(np.float32), poses, rng.uniform(0, 0.08, length), {})
+    return path
+
+
+def test_zarr_reader_and_processing(tmp_path):
+    path = write_zarr(tmp_path / "a.zarr", [12, 9])
+    points, state, action, ends = read_zarr(path)
+    assert points.shape == (21, 64, 3) and ends.tolist() == [12, 21]
+    config = ObservationConfig(num_points=16, crop_margin=0.005)
+    processed = policy_points(points[:3], config)
+    assert processed.shape == (3, 16, 3) and np.all(processed[..., 2] > 0.005)
+    episodes = load_episodes([path, path], config, cache_dir=tmp_path / "cache")
+    assert episodes.episode_ends.tolist() == [12, 21, 33, 42]
+    cached = load_episodes([path], config, cache_dir=tmp_path / "cache")
+    np.testing.assert_array_equal(cached.points, episodes.points[:21])
+    # Bad stores: one line naming the file and field.
+    root = zarr.open_group(str(path), mode="a")
+    root["meta/episode_ends"][:] = [12, 30]
+    with pytest.raises(DatasetError, match=r"a.zarr: meta/episode_ends: ends at 30 frames"):
+        read_zarr(path)
+    root["meta/episode_ends"][:] = [12, 21]
+    state = root["data/state"][:]
+    state[5, 2] = np.nan
+    root["data/state"][:] = state
+    with pytest.raises(DatasetError, match=r"data/state: frame 5 contains NaN"):
+        read_zarr(path)
+    del root["data/action"]
+    with pytest.raises(DatasetError, match="data/action: missing"):
+        read_zarr(path)
+
+
+def test_fresh_policy_predicts_zero_velocity():
+    model = FlowPolicy(TINY_MODEL)
+    args = (jnp.ones((4, 10)), jnp.array(0.3), jnp.array(0.0), jnp.ones((2, 16, 3)),
+            jnp.ones((2, 10)))
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), *args)
+    np.testing.assert_array_equal(jax.jit(model.apply)(params, *args), 0.0)
+    pooled = FlowPolicy(dataclasses.replace(TINY_MODEL, encoder="maxpool"))
+    pooled_params = jax.jit(pooled.init)(jax.random.PRNGKey(0), *args)
+    assert jax.jit(pooled.apply)(pooled_params, *args).shape == (4, 10)
+
+
+def tiny_data(seed, frames=30, num_points=16):
+    rng = np.random.default_rng(seed)
+    ends = np.array([frames // 2, frames])
+    return PolicyData(points=rng.normal(size=(frames, num_points, 3)).astype(np.float32),
+                      state=rng.uniform(-1, 1, (frames, 10)).astype(np.float32),
+                      action=rng.uniform(-1, 1, (frames, 10)).astype(np.float32),
+                      windows=window_indices(ends, TINY_FIT.horizon, TINY_FIT.pad_before,
+                                             TINY_FIT.pad_after))
+
+
+def test_population_equals_separate_runs():
+    """Two policies trained in one vmapped run equal each trained beside a copy of
+    itself instead (the same program, so one compilation): a row's result depends only
+    on its own data and seed."""
+    data = [tiny_data(0), tiny_data(1)]
+    together = fit_policies(data, TINY_FIT, seeds=[3, 4], progress=False)
+    for p in range(2):
+        alone = fit_policies([data[p], data[p]], TINY_FIT, seeds=[[3, 4][p]] * 2,
+                             progress=False)
+        np.testing.assert_allclose(together.totals[p], alone.totals[0], rtol=1e-5, atol=1e-6)
+        for a, b in zip(jax.tree_util.tree_leaves(together.params),
+                        jax.tree_util.tree_leaves(alone.params)):
+            np.testing.assert_allclose(np.asarray(a)[p], np.asarray(b)[0], rtol=1e-5, atol=1e-6)
+    assert np.all(np.isfinite(together.terms)) and together.terms.shape == (2, 6, 2)
+    assert not np.allclose(together.totals[0], together.totals[1])
+
+
+def test_padded_rows_sample_only_their_own_windows():
+    """A population pads shorter datasets to the longest; a row draws windows below its
+    own count, so the padding never reaches a batch."""
+    short, long = tiny_data(0, frames=12), tiny_data(1, frames=30)
+    stacked = stack_population([short, long])
+    assert stacked["windows"].shape[1] == len(long.windows)
+    objective = policy_objective(TINY_FIT, 16, 10)
+    row = {name: value[0] for name, value in stacked.items()}
+    sample = jax.jit(objective.sample)
+    drawn = np.concatenate([np.asarray(sample(row, jax.random.PRNGKey(0), s)["actions"])
+                            for s in range(20)])                      # [20 B, Tp, A]
+    valid = short.action[short.windows]                               # [W, Tp, A]
+    matches = (np.abs(drawn[:, None] - valid[None]).max((2, 3)) == 0).any(1)
+    assert matches.all()
+
+
+def test_resumed_policy_fit_equals_uninterrupted(tmp_path):
+    data = [tiny_data(0)]
+    config = dataclasses.replace(TINY_FIT, checkpoint_every=3)
+    full = fit_policies(data, config, seeds=[0], progress=False)
+
+    def die_at_3(step, total, losses):
+        if step == 3:  # after the checkpoint at 3
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_policies(data, config, seeds=[0], checkpoint_dir=tmp_path, on_chunk=die_at_3)
+    resumed = fit_policies(data, config, seeds=[0], checkpoint_dir=tmp_path, progress=False)
+    np.testing.assert_array_equal(resumed.totals[:, 3:], full.totals[:, 3:])
+    for a, b in zip(jax.tree_util.tree_leaves(full.params),
+                    jax.tree_util.tree_leaves(resumed.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_inference_shapes_and_units():
+    data = [tiny_data(0)]
+    result = fit_policies(data, TINY_FIT, seeds=[0], progress=False)
+    ema = jax.tree_util.tree_map(lambda leaf: leaf[0], result.params["ema"])
+    actions = np.random.default_rng(0).uniform(0, 0.5, (30, 10))
+    policy = Policy(model=TINY_MODEL, params=ema,
+                    state_normalizer=LinearNormalizer.fit(actions),
+                    action_normalizer=LinearNormalizer.fit(actions), obs_horizon=2,
+                    horizon=4, n_action_steps=2, num_points=16)
+    chunk = predict_chunks(policy, data[0].points[None, :2].repeat(3, 0),
+                           actions[None, :2].repeat(3, 0), jax.random.PRNGKey(0))
+    assert chunk.shape == (3, 4, 10) and np.all(np.isfinite(chunk))
