@@ -2,6 +2,7 @@
 the flow network, and population training (vmapped equals separate runs)."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -10,14 +11,24 @@ import pytest
 import zarr
 
 from shapegen_jax.errors import DatasetError
+from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view
+from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
 from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, policy_points,
                                          read_zarr, window_indices)
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.policy.normalizer import LinearNormalizer
+from shapegen_jax.policy.store import load_policy, save_policy
 from shapegen_jax.training.fit_policy import (PolicyData, PolicyFitConfig, fit_policies,
                                               policy_objective, stack_population)
+from shapegen_jax.world import expert as E
+from shapegen_jax.world import scene as W
+from shapegen_jax.world.predicates import REASONS
+from shapegen_jax.world.recording import DEFAULT_SEEDS
+from shapegen_jax.world.render import World
+from shapegen_jax.world.replay import ReplayObject, shape_of
+from shapegen_jax.world.rollout import RolloutCase, run_rollouts
 
 TINY_MODEL = PolicyModelConfig(width=32, depth=1, heads=2, state_width=16)
 TINY_FIT = PolicyFitConfig(steps=6, steps_per_call=3, batch_size=8, warmup_steps=2,
@@ -193,3 +204,59 @@ def test_inference_shapes_and_units():
     chunk = predict_chunks(policy, data[0].points[None, :2].repeat(3, 0),
                            actions[None, :2].repeat(3, 0), jax.random.PRNGKey(0))
     assert chunk.shape == (3, 4, 10) and np.all(np.isfinite(chunk))
+
+
+def tiny_policy(num_points=16):
+    result = fit_policies([tiny_data(0, num_points=num_points)], TINY_FIT, seeds=[0],
+                          progress=False)
+    ema = jax.tree_util.tree_map(lambda leaf: leaf[0], result.params["ema"])
+    rows = np.random.default_rng(0).uniform(0, 0.5, (30, 10))
+    return Policy(model=TINY_MODEL, params=ema, state_normalizer=LinearNormalizer.fit(rows),
+                  action_normalizer=LinearNormalizer.fit(rows), obs_horizon=2, horizon=4,
+                  n_action_steps=2, num_points=num_points)
+
+
+def test_saved_policy_round_trip_and_refusals(tmp_path):
+    policy = tiny_policy()
+    observation = ObservationConfig(num_points=16)
+    folder = save_policy(tmp_path / "p" / "seed_0", policy, observation, 10, 0, ["a.zarr"])
+    loaded, seen = load_policy(folder)
+    assert seen == observation and loaded.horizon == 4 and loaded.n_action_steps == 2
+    for a, b in zip(jax.tree_util.tree_leaves(policy.params),
+                    jax.tree_util.tree_leaves(loaded.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(DatasetError, match="the policy was trained on"):
+        load_policy(folder, expect=ObservationConfig(num_points=32))
+    record = json.loads((folder / "policy.json").read_text())
+    record["model"]["width"] = 64
+    (folder / "policy.json").write_text(json.dumps(record))
+    with pytest.raises(DatasetError, match="params.msgpack: does not hold the weights|weight "
+                                           "shapes differ"):
+        load_policy(folder)
+    with pytest.raises(DatasetError, match="policy.json: missing"):
+        load_policy(tmp_path)
+
+
+def test_policy_controls_a_rollout_through_the_generation_observation_path():
+    """An (untrained) policy drives a closed-loop rollout: its observations are made by
+    generation's crop and sampling and the policy's N_pol processing, its chunks are
+    executed, and the verdict is a replay verdict with a known reason."""
+    rng = np.random.default_rng(0)
+    shape = shape_of("mug", DEFAULT_SEEDS["mug"])
+    episode = E.run_expert("hang_mug", shape, rng, time_scale=0.15)
+    camera = W.make_camera(64, 36)
+    case = RolloutCase(task="hang_mug", camera=camera, layout=episode.layout,
+                       obj=ReplayObject(shape), start_pose=episode.object_poses["mug"][0],
+                       static={}, start_action=episode.actions[0],
+                       start_width=float(episode.gripper[0]), max_steps=9)
+    policy = tiny_policy()
+    view = camera_view(World(camera, episode.layout))
+    controller = PolicyController(policy, ObservationConfig(num_points=16),
+                                  GenerationConfig(num_points=256), [view], jax.random.PRNGKey(0))
+    result, = run_rollouts([case], controller, policy.obs_horizon, policy.n_action_steps)
+    assert result.actions.shape == (9, 4, 4) and result.gripper.shape == (9,)
+    rotations = result.actions[1:, :3, :3]                  # Gram-Schmidt: proper rotations
+    np.testing.assert_allclose(rotations @ np.swapaxes(rotations, 1, 2),
+                               np.broadcast_to(np.eye(3), rotations.shape), atol=1e-6)
+    assert not result.success and result.verdict.reason in REASONS
+    assert controller.frames >= 5

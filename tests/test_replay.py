@@ -13,6 +13,7 @@ from shapegen_jax.world import scene as W
 from shapegen_jax.world import predicates as P
 from shapegen_jax.world.replay import (ReplayObject, replay, replay_demo, replay_episode,
                                             shape_of)
+from shapegen_jax.world.rollout import RolloutCase, run_rollouts
 
 TIME_SCALE = 0.3
 
@@ -124,3 +125,56 @@ def test_replay_demo_folder(tmp_path):
     result = replay_demo(path)
     assert result.success, result.details["failures"]
     assert result.attach is not None and result.detach is not None
+
+
+class _ExpertController:
+    """Plays back each rollout's expert actions, chunk by chunk, and records what the
+    world showed it: a closed-loop rollout of a perfect open-loop policy."""
+
+    def __init__(self, episodes, chunk):
+        self.episodes, self.chunk, self.calls = episodes, chunk, 0
+        self.seen = []
+
+    def observe(self, index, frame, ee_pose, width):
+        self.seen.append((frame.depth.copy(), ee_pose.copy(), width))
+        return len(self.seen)
+
+    def act(self, histories):
+        start = 1 + self.calls * self.chunk
+        self.calls += 1
+        poses, widths = [], []
+        for episode in self.episodes:
+            idx = np.clip(np.arange(start, start + self.chunk), 0, episode.num_frames - 1)
+            poses.append(episode.actions[idx])
+            widths.append(episode.gripper[idx])
+        return np.stack(poses), np.stack(widths)
+
+
+@pytest.mark.parametrize("task", ["hang_mug", "pour_water"])
+def test_rollout_of_expert_actions_gives_the_replay_verdict(task, episodes):
+    """Closed-loop, executing the expert's own actions: every verdict is replay's, for
+    the unchanged episode (a success) and for one whose object is swapped for a bigger
+    copy (the expert's grasp now fails the same way in both)."""
+    chosen = episodes[task][:2]
+    camera = W.make_camera(64, 36)
+    cases, expected = [], []
+    for k, episode in enumerate(chosen):
+        obj = ReplayObject(episode.shapes[episode.gripped], scale=1.0 if k == 0 else 1.4)
+        start = episode.object_poses[episode.gripped][0]
+        cases.append(RolloutCase(task=task, camera=camera, layout=episode.layout, obj=obj,
+                                 start_pose=start, static=_static(episode),
+                                 start_action=episode.actions[0],
+                                 start_width=float(episode.gripper[0]),
+                                 max_steps=episode.num_frames))
+        expected.append(replay(task, episode.layout, obj, start, episode.actions,
+                               episode.gripper, _static(episode)))
+    controller = _ExpertController(chosen, chunk=8)
+    results = run_rollouts(cases, controller, obs_horizon=2, n_action_steps=8)
+    for result, reference, episode in zip(results, expected, chosen):
+        np.testing.assert_allclose(result.actions, episode.actions)
+        assert result.success == reference.success and result.verdict.reason == reference.reason
+        np.testing.assert_allclose(result.verdict.object_poses, reference.object_poses)
+    assert results[0].success and not results[1].success
+    # The controller saw frames with the robot in them (depth changes between chunks).
+    assert len(controller.seen) > 4 and not np.array_equal(controller.seen[0][0],
+                                                           controller.seen[-1][0])

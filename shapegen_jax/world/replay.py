@@ -221,6 +221,55 @@ def _closing_segments(gripper: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
+@dataclasses.dataclass
+class Attachment:
+    """Where the object is in every frame of a trajectory (the module docstring's rules).
+
+    Attributes:
+      poses: [L, 4, 4] canonical object -> base.
+      attach, detach: frames (None: never grasped / never released).
+      contact: the grasp's predicates.GraspContact, or None.
+      grasp_segment: (first, last) frame of the grasp's closing segment, or None.
+      grasp: [4, 4] EE pose in the object frame while held, or None.
+      segments: every closing segment.
+    """
+
+    poses: np.ndarray
+    attach: int | None
+    detach: int | None
+    contact: object
+    grasp_segment: tuple[int, int] | None
+    grasp: np.ndarray | None
+    segments: list[tuple[int, int]]
+
+
+def attachment(obj: ReplayObject, start_pose: np.ndarray, actions: np.ndarray,
+               gripper: np.ndarray) -> Attachment:
+    """The object's kinematic path under actions [L, 4, 4] and gripper [L]: replay's
+    grasp and attachment, which a closed-loop rollout also needs to render each frame."""
+    num = len(actions)
+    segments = _closing_segments(gripper)
+    attach = contact = grasp_segment = grasp = None
+    for seg in segments:
+        c = P.grasp_contact(obj, start_pose, actions[seg[1]], gripper[seg[0] - 1])
+        if c.between:
+            attach, contact, grasp_segment = seg[1], c, seg
+            break
+    poses = np.broadcast_to(start_pose, (num, 4, 4)).copy()
+    detach = None
+    if attach is not None:
+        held = start_pose.copy()
+        held[:3, 3] += contact.shift
+        grasp = T.invert(held) @ actions[attach]            # EE in the object frame
+        opens = np.nonzero(np.diff(gripper[attach:]) > P.WIDTH_EPS)[0]
+        detach = attach + int(opens[0]) + 1 if len(opens) else None
+        end = num if detach is None else detach
+        poses[attach:end] = actions[attach:end] @ T.invert(grasp)
+        if detach is not None:
+            poses[detach:] = poses[detach - 1]
+    return Attachment(poses, attach, detach, contact, grasp_segment, grasp, segments)
+
+
 def replay(task: str, layout: W.Layout, obj: ReplayObject, start_pose: np.ndarray,
            actions: np.ndarray, gripper: np.ndarray,
            static: dict[str, tuple[ReplayObject, np.ndarray]] | None = None) -> ReplayResult:
@@ -249,14 +298,9 @@ def replay(task: str, layout: W.Layout, obj: ReplayObject, start_pose: np.ndarra
     checks: list[P.Check] = []
     details: dict = {}
 
-    # Grasp: the first closing segment with object surface between the pads.
-    segments = _closing_segments(gripper)
-    attach = contact = grasp_segment = None
-    for seg in segments:
-        c = P.grasp_contact(obj, start_pose, actions[seg[1]], gripper[seg[0] - 1])
-        if c.between:
-            attach, contact, grasp_segment = seg[1], c, seg
-            break
+    held = attachment(obj, start_pose, actions, gripper)
+    poses, attach, detach, contact = held.poses, held.attach, held.detach, held.contact
+    segments = held.segments
     last_close = segments[-1][1] if segments else num - 1
     torque = None
     if contact is not None and contact.between:
@@ -269,7 +313,7 @@ def replay(task: str, layout: W.Layout, obj: ReplayObject, start_pose: np.ndarra
     details["grasp"] = grasp_check.details
 
     # Open fingers must not sink into the object on the way in.
-    approach = num if grasp_segment is None else grasp_segment[0]
+    approach = num if held.grasp_segment is None else held.grasp_segment[0]
     depth = _approach_penetration(obj, start_pose, actions[:approach], gripper[:approach])
     details["finger_penetration_mm"] = 1e3 * float(depth.max(initial=0.0))
     bad = np.nonzero(depth > P.FINGER_PENETRATION_TOL)[0]
@@ -277,21 +321,8 @@ def replay(task: str, layout: W.Layout, obj: ReplayObject, start_pose: np.ndarra
         checks.append(P.fail("not_grasped", int(bad[0]), message=(
             f"an open finger sinks {1e3 * depth[bad[0]]:.1f} mm into the object at frame "
             f"{int(bad[0])}, before the fingers close")))
-
-    # Kinematic attachment.
-    poses = np.broadcast_to(start_pose, (num, 4, 4)).copy()
-    detach = None
-    if attach is not None:
-        held = start_pose.copy()
-        held[:3, 3] += contact.shift
-        grasp = T.invert(held) @ actions[attach]            # EE in the object frame
-        opens = np.nonzero(np.diff(gripper[attach:]) > P.WIDTH_EPS)[0]
-        detach = attach + int(opens[0]) + 1 if len(opens) else None
-        end = num if detach is None else detach
-        poses[attach:end] = actions[attach:end] @ T.invert(grasp)
-        if detach is not None:
-            poses[detach:] = poses[detach - 1]
-        details["grasp_pose"] = grasp.tolist()
+    if held.grasp is not None:
+        details["grasp_pose"] = held.grasp.tolist()
 
     # Collisions with props and static objects.
     collision = P.check_collision(P.clearances(obj, poses, layout, static))

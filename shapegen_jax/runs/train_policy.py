@@ -1,0 +1,149 @@
+"""Trains flow policies on DP3/ManiFlow zarrs: the run behind `experiments/train_policy.py`.
+
+    python experiments/train_policy.py --data generated/hang_mug_0.zarr,... \
+        --out policies/hang_mug_shapegen --seeds 0,1
+
+All seeds train at once as one vmapped population (training/fit_policy.py), each with
+its own init and batches. The last episode of the data is held out (when there are at
+least two) and each policy's action MSE on it, in normalised units over the executed
+steps of every window, is reported. Each seed's policy goes to <out>/seed_<s>
+(policy/store.py). Without --data, the workspace's generated zarr of --task is used,
+generated first (runs/generate.py) when missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+import time
+
+import jax
+import numpy as np
+
+from shapegen_jax.errors import ConfigError
+from shapegen_jax.policy.dataset import ObservationConfig, load_episodes, window_indices
+from shapegen_jax.policy.inference import Policy, predict_chunks
+from shapegen_jax.policy.normalizer import LinearNormalizer
+from shapegen_jax.policy.store import save_policy
+from shapegen_jax.runs import generate
+from shapegen_jax.runs.workspace import Workspace, quick_config, save_config
+from shapegen_jax.training.fit_policy import PolicyData, PolicyFitConfig, fit_policies
+from shapegen_jax.utils.config_flags import save_json
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainPolicyConfig:
+    """python experiments/train_policy.py --data generated/hang_mug_0.zarr --out policies/x"""
+
+    data: tuple[str, ...] = ()  # zarrs to train on; (): <workdir>/generated/<task>_0.zarr (generated if missing).
+    task: str = "hang_mug"  # the built-in task whose generated zarr is the default data.
+    out: str = ""  # policy folder (one seed_<s> per seed); "": <workdir>/policies/<task>.
+    out_dir: str = ""  # metrics, config; "": <workdir>/results/train_policy_<out name>.
+    seeds: tuple[int, ...] = (0,)  # one policy per seed, trained as one population.
+    holdout: bool = True  # hold out the last episode for the action-MSE report (needs >= 2).
+    observation: ObservationConfig = ObservationConfig()  # what the policy sees.
+    fit: PolicyFitConfig = PolicyFitConfig()  # training.
+    inference_steps: int = 2  # Euler steps per chunk at evaluation (10: ManiFlow's configs).
+
+    def policy_dir(self, workspace: Workspace) -> Path:
+        return Path(self.out) if self.out else Path(workspace.root, "policies",
+                                                     *(("quick",) if workspace.quick else ()),
+                                                     self.task)
+
+    def results_dir(self, workspace: Workspace) -> Path:
+        return (Path(self.out_dir) if self.out_dir
+                else workspace.results(f"train_policy_{self.policy_dir(workspace).name}"))
+
+
+QUICK = {"fit.steps": 40, "fit.steps_per_call": 20, "fit.batch_size": 8,
+         "fit.warmup_steps": 5, "fit.model.width": 32, "fit.model.depth": 1,
+         "fit.model.heads": 2, "fit.model.state_width": 16, "observation.num_points": 32}
+
+
+def default_data(config: TrainPolicyConfig, workspace: Workspace) -> list[Path]:
+    """config.data, or the workspace's generated zarr of config.task (made if missing)."""
+    if config.data:
+        return [Path(p) for p in config.data]
+    path = workspace.generated(f"{config.task}_0")
+    if not (path / ".zgroup").is_file():
+        print(f"no {path}: generating it (python experiments/generate.py --task {config.task}"
+              f"{' --quick' if workspace.quick else ''})")
+        gen = generate.GenerateConfig(task=config.task)
+        if workspace.quick:
+            gen = quick_config(gen, generate.QUICK)
+        generate.run(gen, workspace)
+    return [path]
+
+
+def heldout_mse(policy: Policy, points, state, actions, windows, key) -> float:
+    """Mean squared action error (normalised units) of the executed steps To-1 ..
+    To-2+n_action_steps of every window in `windows` [W, Tp]."""
+    To = policy.obs_horizon
+    obs = windows[:, :To]
+    predicted = predict_chunks(policy, points[obs], state[obs], key)
+    executed = slice(To - 1, To - 1 + policy.n_action_steps)
+    target = policy.action_normalizer.normalize(actions[windows][:, executed])
+    return float(np.mean((policy.action_normalizer.normalize(np.asarray(predicted))[:, executed]
+                          - target) ** 2))
+
+
+def run(config: TrainPolicyConfig, workspace: Workspace = Workspace(),
+        progress: bool = True) -> dict:
+    """Trains len(config.seeds) policies; returns metrics."""
+    if not config.seeds:
+        raise ConfigError("seeds: at least one")
+    paths = default_data(config, workspace)
+    episodes = load_episodes(paths, config.observation, cache_dir=workspace.cache())
+    fit = config.fit
+    ends = episodes.episode_ends
+    split = len(ends) - 1 if config.holdout and len(ends) >= 2 else len(ends)
+    train_frames = int(ends[split - 1])
+    state_norm = LinearNormalizer.fit(episodes.state[:train_frames])
+    action_norm = LinearNormalizer.fit(episodes.action[:train_frames])
+    windows = window_indices(ends[:split], fit.horizon, fit.pad_before, fit.pad_after)
+    data = PolicyData(points=episodes.points[:train_frames],
+                      state=state_norm.normalize(episodes.state[:train_frames]),
+                      action=action_norm.normalize(episodes.action[:train_frames]),
+                      windows=windows)
+    out = config.policy_dir(workspace)
+    start = time.perf_counter()
+    result = fit_policies([data] * len(config.seeds), fit, config.seeds,
+                          checkpoint_dir=out.with_name(out.name + ".ckpt") if fit.checkpoint_every
+                          else None, progress=progress,
+                          names=[f"seed {s}" for s in config.seeds])
+    seconds = time.perf_counter() - start
+
+    heldout = None
+    if split < len(ends):
+        heldout = window_indices(ends[split:] - train_frames, fit.horizon, fit.pad_before,
+                                 fit.pad_after) + train_frames
+    metrics = {"data": [str(p) for p in paths], "frames": int(ends[-1]),
+               "train_frames": train_frames, "windows": int(len(windows)),
+               "heldout_windows": 0 if heldout is None else int(len(heldout)),
+               "seconds_train": seconds, "steps": fit.steps,
+               "seconds_per_step": seconds / max(fit.steps, 1),
+               "num_params": int(sum(np.prod(leaf.shape[1:]) for leaf in
+                                     jax.tree_util.tree_leaves(result.params["ema"]))),
+               "policies": {}}
+    for p, seed in enumerate(config.seeds):
+        ema = jax.tree_util.tree_map(lambda leaf: leaf[p], result.params["ema"])
+        policy = Policy(model=fit.model, params=ema, state_normalizer=state_norm,
+                        action_normalizer=action_norm, obs_horizon=fit.obs_horizon,
+                        horizon=fit.horizon, n_action_steps=fit.n_action_steps,
+                        num_points=config.observation.num_points,
+                        inference_steps=config.inference_steps)
+        entry = {"flow_loss": float(result.terms[p, -1, 0]),
+                 "consistency_loss": float(result.terms[p, -1, 1])}
+        if heldout is not None:
+            entry["heldout_action_mse"] = heldout_mse(
+                policy, episodes.points, episodes.state, episodes.action, heldout,
+                jax.random.PRNGKey(seed))
+        folder = save_policy(out / f"seed_{seed}", policy, config.observation,
+                             episodes.state.shape[1], seed, [str(p) for p in paths],
+                             {"fit": dataclasses.asdict(fit)})
+        entry["folder"] = str(folder)
+        metrics["policies"][str(seed)] = entry
+    results = config.results_dir(workspace)
+    save_json(metrics, results / "metrics.json")
+    save_config(config, workspace, results)
+    return metrics
