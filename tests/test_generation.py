@@ -21,6 +21,7 @@ from shapegen_jax.generation import (EpisodeWriter, align_rigid, align_simple,
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import SourceFrames, composite_chunks
 from shapegen_jax.generation.planning import plan_episode
+from shapegen_jax.generation.source import write_source_zarr
 from shapegen_jax.generation.substitution import Substitution, attach_anchor, mapped_point_sets
 from shapegen_jax.geometry import se3
 from shapegen_jax.geometry.raycast import ObjectRenderer
@@ -593,3 +594,19 @@ def _apply(transform, points):
     if points.ndim == 1:
         return np.einsum("...ij,j->...i", transform[..., :3, :3], points) + transform[..., :3, 3]
     return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def test_source_demos_as_a_zarr(pour_demo, tmp_path):
+    """The source demo written as an episode: its recorded actions as pose rows, its
+    clouds cropped to the workspace and sampled like generated frames."""
+    config = GenerationConfig(num_points=128)
+    path = write_source_zarr([pour_demo], tmp_path / "source.zarr", config)
+    root = zarr.open(str(path), mode="r")
+    assert root["meta/episode_ends"][:].tolist() == [pour_demo.num_frames]
+    np.testing.assert_allclose(root["data/state"][:], pose_rows(pour_demo.actions,
+                                                               pour_demo.gripper))
+    clouds = root["data/point_cloud"][:]
+    lo, hi = np.array(config.workspace[0::2]), np.array(config.workspace[1::2])
+    assert clouds.shape == (pour_demo.num_frames, 128, 3)
+    assert np.all((clouds >= lo - 1e-6) & (clouds <= hi + 1e-6))
+    assert root.attrs["episodes"][0]["source"] is True
