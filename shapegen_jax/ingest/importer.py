@@ -424,6 +424,8 @@ def import_recording(recording: lab.LabRecording, out: Path,
     out/import_report.json and out/import_report.png. Raises RecordingError on a bad
     input or a failed check (unless options.warn_only), before anything is written."""
     out = Path(out)
+    if out.exists() and not (out / META_FILE).is_file():  # before the work, not after it
+        raise RecordingError(f"{out}: exists and is not a demo folder; not overwriting it")
     frames = _read_frames(Path(recording.rgbd), options)
     L = len(frames.stems)
     log(f"frames: {L} ({frames.depth.shape[2]}x{frames.depth.shape[1]}), camera "
