@@ -96,17 +96,19 @@ class RolloutResult:
 
 def _render(world: World, case: RolloutCase, actions: np.ndarray, gripper: np.ndarray,
             frames: Sequence[int]) -> list[tuple[Frame, np.ndarray, float]]:
-    """Frames at the given indices of the executed trajectory so far, with the object
-    where the kinematic rules put it and the fingers stopped on it while it is held."""
+    """(frame, EE pose, commanded width) at the given indices of the executed trajectory
+    so far, with the object where the kinematic rules put it and the fingers drawn
+    stopped on it while it is held."""
     held = attachment(case.obj, case.start_pose, actions, gripper)
     out = []
     for t in frames:
-        width = float(gripper[t])
+        commanded = width = float(gripper[t])
         if held.attach is not None and held.attach <= t < (held.detach or len(actions)):
             width = max(width, float(held.contact.closed_width))
         objects = {"object": (case.obj.mesh, held.poses[t])}
         objects.update({name: (o.mesh, pose) for name, (o, pose) in case.static.items()})
-        out.append((world.render(objects, actions[t], width), actions[t], width))
+        # The controller's state is the commanded width, as the demos record it.
+        out.append((world.render(objects, actions[t], width), actions[t], commanded))
     return out
 
 
