@@ -20,6 +20,8 @@ from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, polic
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.policy.store import load_policy, save_policy
+from shapegen_jax.runs import eval_policy
+from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import (PolicyData, PolicyFitConfig, fit_policies,
                                               policy_objective, stack_population)
 from shapegen_jax.world import expert as E
@@ -260,3 +262,19 @@ def test_policy_controls_a_rollout_through_the_generation_observation_path():
                                np.broadcast_to(np.eye(3), rotations.shape), atol=1e-6)
     assert not result.success and result.verdict.reason in REASONS
     assert controller.frames >= 5
+
+
+def test_eval_policy_quick_reports_cells(tmp_path):
+    """eval_policy on a saved (untrained) policy: every rollout is judged, per test
+    object and per layout, and the figure is written."""
+    workspace = Workspace(str(tmp_path), quick=True)
+    policy = tiny_policy()
+    folder = save_policy(tmp_path / "policies" / "quick" / "hang_mug" / "seed_0", policy,
+                         ObservationConfig(num_points=16), 10, 0, [], {"stored_points": 256})
+    config = quick_config(eval_policy.EvalPolicyConfig(task="hang_mug"), eval_policy.QUICK)
+    metrics = eval_policy.run(config, workspace, progress=False)
+    entry = metrics["policies"]["seed_0"]
+    assert entry["total"] == 1 and entry["per_instance"] == [entry["success"]]
+    assert sum(entry["reasons"].values()) == 1 and entry["rollouts"][0]["steps"] > 1
+    assert (tmp_path / "results" / "quick" / "eval_policy_hang_mug" / "rollout.png").is_file()
+    assert folder.name == "seed_0"

@@ -22,11 +22,13 @@ poses by Gram-Schmidt on the two rotation columns (writer.rows_to_poses).
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Sequence
 
 import jax
 import numpy as np
 
+from shapegen_jax.demo.load import load_demo
 from shapegen_jax.demo.schema import CameraMeta
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig
@@ -34,6 +36,9 @@ from shapegen_jax.generation.observation import cropped_clouds
 from shapegen_jax.generation.writer import pose_rows, rows_to_poses
 from shapegen_jax.policy.dataset import ObservationConfig, policy_points
 from shapegen_jax.policy.inference import Policy, predict_chunks
+from shapegen_jax.world.recording import load_world
+from shapegen_jax.world.replay import ReplayObject
+from shapegen_jax.world.rollout import RolloutCase
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +66,8 @@ class PolicyController:
         self.views = list(views)
         self.key = key
         self.frames = 0
+        self.inference_seconds: list[float] = []   # per act call (one chunk for the batch)
+        self.first_clouds: list[np.ndarray] = []   # rollout 0's observations, for figures
 
     def observe(self, index: int, frame, ee_pose: np.ndarray, width: float):
         cloud = cropped_clouds(frame.depth[None], self.views[index], self.generation)[0]
@@ -69,14 +76,44 @@ class PolicyController:
                                      seed=self.frames)
         points = policy_points(stored[None], self.observation, seed=self.frames)[0]
         self.frames += 1
+        if index == 0:
+            self.first_clouds.append(points)
         return points, pose_rows(ee_pose[None], np.array([width]))[0]
 
     def act(self, histories):
         points = np.stack([[h[0] for h in history] for history in histories])  # [B, To, N, 3]
         state = np.stack([[h[1] for h in history] for history in histories])   # [B, To, S]
         self.key, key = jax.random.split(self.key)
+        began = time.perf_counter()
         rows = np.asarray(predict_chunks(self.policy, points, state, key))    # [B, Tp, A]
+        self.inference_seconds.append(time.perf_counter() - began)
         To, n = self.policy.obs_horizon, self.policy.n_action_steps
         executed = rows[:, To - 1:To - 1 + n]
         poses = np.stack([rows_to_poses(chunk) for chunk in executed])        # [B, n, 4, 4]
         return poses, executed[..., -1]
+
+
+def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: float = 1.0,
+                  max_steps_factor: float = 1.5) -> tuple[list[RolloutCase], list[CameraView]]:
+    """A policy table cell's rollouts: every test shape (uniformly scaled by `scale`) at
+    every source demo's layout, standing where the demo's object stood, with the end
+    effector at the demo's first pose and the demo's other objects where they stood.
+    Each runs for max_steps_factor x the demo's length. Returns (cases, their views),
+    shape-major (all layouts of shape 0 first)."""
+    cases, views = [], []
+    worlds = [load_world(path) for path in demo_paths]
+    demos = [load_demo(path) for path in demo_paths]
+    for shape in shapes:
+        for demo, (world, record) in zip(demos, worlds):
+            gripped = record["gripped"]
+            static = {name: (ReplayObject.from_seed(o["category"], o["seed"], o.get("scale", 1.0)),
+                             np.asarray(o["start_pose_base"], float))
+                      for name, o in record["objects"].items() if name != gripped}
+            start = np.asarray(demo.camera.T_c2b, float) @ demo.objects[gripped].poses[0]
+            cases.append(RolloutCase(task=task, camera=world.camera, layout=world.layout,
+                                     obj=ReplayObject(shape, float(scale)), start_pose=start,
+                                     static=static, start_action=demo.actions[0],
+                                     start_width=float(demo.gripper[0]),
+                                     max_steps=int(round(max_steps_factor * demo.num_frames))))
+            views.append(camera_view(world))
+    return cases, views

@@ -21,7 +21,8 @@ import jax
 import numpy as np
 
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.policy.dataset import ObservationConfig, load_episodes, window_indices
+from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, read_zarr,
+                                         window_indices)
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.policy.store import save_policy
@@ -94,6 +95,9 @@ def run(config: TrainPolicyConfig, workspace: Workspace = Workspace(),
         raise ConfigError("seeds: at least one")
     paths = default_data(config, workspace)
     episodes = load_episodes(paths, config.observation, cache_dir=workspace.cache())
+    # The zarr's own point count: rollouts sample rendered frames to it first, as the
+    # writer did, before the policy's processing.
+    stored_points = int(read_zarr(paths[0])[0].shape[1])
     fit = config.fit
     ends = episodes.episode_ends
     split = len(ends) - 1 if config.holdout and len(ends) >= 2 else len(ends)
@@ -140,7 +144,7 @@ def run(config: TrainPolicyConfig, workspace: Workspace = Workspace(),
                 jax.random.PRNGKey(seed))
         folder = save_policy(out / f"seed_{seed}", policy, config.observation,
                              episodes.state.shape[1], seed, [str(p) for p in paths],
-                             {"fit": dataclasses.asdict(fit)})
+                             {"fit": dataclasses.asdict(fit), "stored_points": stored_points})
         entry["folder"] = str(folder)
         metrics["policies"][str(seed)] = entry
     results = config.results_dir(workspace)

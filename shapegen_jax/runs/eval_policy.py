@@ -1,0 +1,134 @@
+"""Closed-loop evaluation of trained policies: the run behind `experiments/eval_policy.py`.
+
+    python experiments/eval_policy.py --policy policies/hang_mug --task hang_mug
+
+Every seed folder under --policy (or the one given) runs on the same cell: the first
+--num_test_shapes held-out shapes from --test_first_seed on that every task of the
+category can do (evaluation/heldout.py; 13000 by default, apart from the replay
+tables' 12000 so no policy test object is a replay test object), each at the layouts
+of the task's source demos <workdir>/demos/<task>_0.. (made if missing), in lockstep
+(world/rollout.py, evaluation/closed_loop.py). The verdict of each rollout is replay's.
+Prints success per test object and per layout with failure reasons; writes
+metrics.json, config.json and rollout.png (rollout 0's observations).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+import time
+
+import jax
+import numpy as np
+
+from shapegen_jax.errors import ConfigError, MissingInputError
+from shapegen_jax.evaluation.closed_loop import PolicyController, rollout_cases
+from shapegen_jax.evaluation.heldout import held_out_shapes
+from shapegen_jax.generation.config import GenerationConfig
+from shapegen_jax.policy.store import POLICY_FILE, load_policy
+from shapegen_jax.runs import inputs
+from shapegen_jax.runs.workspace import Workspace, save_config
+from shapegen_jax.shapes import procedural
+from shapegen_jax.utils.config_flags import save_json
+from shapegen_jax.visualization.figures import point_sets_figure
+from shapegen_jax.world import expert as E
+from shapegen_jax.world.recording import DEFAULT_SEEDS
+from shapegen_jax.world.rollout import run_rollouts
+
+POLICY_TEST_FIRST_SEED = 13000
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalPolicyConfig:
+    """python experiments/eval_policy.py --policy policies/hang_mug --task hang_mug"""
+
+    policy: str = ""  # a policy folder, or one holding seed_<s> folders; "": <workdir>/policies/<task>.
+    task: str = "hang_mug"  # hang_mug | hang_mug_hard | serve_kettle | pour_water.
+    num_demos: int = 5  # layouts: the source demos <task>_0 .. (recorded if missing).
+    num_test_shapes: int = 4  # held-out test objects.
+    test_first_seed: int = POLICY_TEST_FIRST_SEED  # held-out shapes from this seed on.
+    scale: float = 1.0  # test objects' uniform scale.
+    max_steps_factor: float = 1.5  # rollout length / source demo length.
+    inference_steps: int = 0  # Euler steps per chunk; 0: the policy's own.
+    seed: int = 0  # sampling noise of the policies.
+    out_dir: str = ""  # "": <workdir>/results/eval_policy_<task>.
+
+    def policy_dir(self, workspace: Workspace) -> Path:
+        return Path(self.policy) if self.policy else Path(
+            workspace.root, "policies", *(("quick",) if workspace.quick else ()), self.task)
+
+    def results_dir(self, workspace: Workspace) -> Path:
+        return Path(self.out_dir) if self.out_dir else workspace.results(
+            f"eval_policy_{self.task}")
+
+
+QUICK = {"num_demos": 1, "num_test_shapes": 1, "max_steps_factor": 0.3}
+
+
+def policy_folders(path: Path) -> list[Path]:
+    """`path` itself when it is a policy, else its seed_* policies."""
+    if (path / POLICY_FILE).is_file():
+        return [path]
+    folders = sorted(p for p in path.glob("seed_*") if (p / POLICY_FILE).is_file())
+    if not folders:
+        raise MissingInputError(f"{path}: no policy (policy.json) here or in seed_*/; train "
+                                "one with python experiments/train_policy.py")
+    return folders
+
+
+def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
+        progress: bool = True) -> dict:
+    if config.task not in E.TASKS:
+        raise ConfigError(f"task: unknown '{config.task}'; known: " + ", ".join(E.TASKS))
+    folders = policy_folders(config.policy_dir(workspace))
+    category = E.TASK_CATEGORY[config.task]
+    source = procedural.make_shape(category, DEFAULT_SEEDS[category])
+    shapes = held_out_shapes([t for t in E.TASKS if E.TASK_CATEGORY[t] == category], source,
+                             config.num_test_shapes, (config.scale,), config.test_first_seed)
+    demos = inputs.source_demos(workspace, config.task, config.num_demos, progress=progress)
+    cases, views = rollout_cases(config.task, demos, shapes, config.scale,
+                                 config.max_steps_factor)
+    metrics: dict = {"task": config.task, "test_shapes": [s.seed for s in shapes],
+                     "layouts": [str(d) for d in demos], "policies": {}}
+    figure_clouds = None
+    for folder in folders:
+        policy, observation = load_policy(folder, config.inference_steps or None)
+        record = json.loads((folder / POLICY_FILE).read_text())
+        generation = GenerationConfig(num_points=int(record.get("stored_points", 8192)))
+        controller = PolicyController(policy, observation, generation, views,
+                                      jax.random.PRNGKey(config.seed))
+        began = time.perf_counter()
+        results = run_rollouts(cases, controller, policy.obs_horizon, policy.n_action_steps)
+        seconds = time.perf_counter() - began
+        success = np.array([r.success for r in results]).reshape(len(shapes), len(demos))
+        reasons = [r.verdict.reason for r in results]
+        entry = {"success": int(success.sum()), "total": int(success.size),
+                 "per_instance": success.sum(1).tolist(), "per_layout": success.sum(0).tolist(),
+                 "reasons": {k: reasons.count(k) for k in sorted(set(reasons), key=str)},
+                 "rollouts": [{"shape": s.seed, "layout": d.name, "success": bool(r.success),
+                               "reason": r.verdict.reason, "steps": len(r.actions)}
+                              for (s, d), r in zip(((s, d) for s in shapes for d in demos),
+                                                   results)],
+                 "seconds": seconds, "rollouts_per_second": len(results) / seconds,
+                 # The first call compiles.
+                 "inference_ms_per_chunk": 1000 * float(np.median(
+                     controller.inference_seconds[1:] or controller.inference_seconds))}
+        metrics["policies"][folder.name] = entry
+        if progress:
+            print(f"{folder}: {entry['success']}/{entry['total']}; per test object "
+                  f"{entry['per_instance']} (of {len(demos)}), per layout {entry['per_layout']}; "
+                  f"failures {entry['reasons']}")
+        figure_clouds = figure_clouds or controller.first_clouds
+    out = config.results_dir(workspace)
+    if figure_clouds:
+        picks = np.unique(np.linspace(0, len(figure_clouds) - 1, 4).round().astype(int))
+        clouds = [figure_clouds[i] for i in picks]
+        # Coloured by height above the table: the gripper and the lifted mug stand out.
+        colors = [np.stack([h, 0.3 + 0.0 * h, 1.0 - h], -1) for h in
+                  (np.clip(c[:, 2] / max(float(c[:, 2].max()), 1e-6), 0, 1) for c in clouds)]
+        point_sets_figure(clouds, colors, [f"rollout 0, observation {i}" for i in picks],
+                          out / "rollout.png", size=6.0)
+    save_json(metrics, out / "metrics.json")
+    save_config(config, workspace, out)
+    return metrics
