@@ -610,3 +610,14 @@ def test_source_demos_as_a_zarr(pour_demo, tmp_path):
     assert clouds.shape == (pour_demo.num_frames, 128, 3)
     assert np.all((clouds >= lo - 1e-6) & (clouds <= hi + 1e-6))
     assert root.attrs["episodes"][0]["source"] is True
+
+
+def test_table_margin_crops_the_table(pour_demo, tmp_path):
+    """table_margin drops the table top's points before sampling (the workspace floor is
+    raised), so every sampled point stands above it; 0 keeps them."""
+    kept = write_source_zarr([pour_demo], tmp_path / "kept.zarr", GenerationConfig(num_points=64))
+    cropped = write_source_zarr([pour_demo], tmp_path / "cropped.zarr",
+                                GenerationConfig(num_points=64, table_margin=0.005))
+    low = zarr.open(str(kept), mode="r")["data/point_cloud"][:][..., 2]
+    high = zarr.open(str(cropped), mode="r")["data/point_cloud"][:][..., 2]
+    assert np.mean(low < 0.005) > 0.3 and np.all(high > 0.005 - 1e-6)

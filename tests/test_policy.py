@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import zarr
 
-from shapegen_jax.errors import DatasetError
+from shapegen_jax.errors import DatasetError, GenerationError
 from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view
 from shapegen_jax.generation.config import GenerationConfig
-from shapegen_jax.generation.writer import EpisodeWriter
+from shapegen_jax.generation.writer import EpisodeWriter, pose_rows, rows_to_poses
+from shapegen_jax.geometry.transforms import rot_y, rot_z
 from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
 from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, policy_points,
                                          read_zarr, window_indices)
@@ -278,3 +279,32 @@ def test_eval_policy_quick_reports_cells(tmp_path):
     assert sum(entry["reasons"].values()) == 1 and entry["rollouts"][0]["steps"] > 1
     assert (tmp_path / "results" / "quick" / "eval_policy_hang_mug" / "rollout.png").is_file()
     assert folder.name == "seed_0"
+
+
+def test_writer_state_key_and_delta_actions(tmp_path):
+    """state_key agent_pos and action_mode delta: the delta rows integrate back to the
+    absolute poses, the policy reader takes agent_pos and refuses deltas, and a store is
+    never appended in another mode."""
+    rng = np.random.default_rng(1)
+    poses = np.tile(np.eye(4), (6, 1, 1))
+    poses[:, :3, :3] = [rot_z(a) @ rot_y(0.5 * a) for a in rng.uniform(-1, 1, 6)]
+    poses[:, :3, 3] = rng.normal(size=(6, 3)) * 0.1
+    widths = rng.uniform(0, 0.08, 6)
+    points = rng.uniform(0, 0.2, (6, 8, 3)).astype(np.float32)
+    writer = EpisodeWriter(tmp_path / "d.zarr", 8, state_key="agent_pos", action_mode="delta")
+    writer.add_episode(points, poses, widths)
+    root = zarr.open(str(tmp_path / "d.zarr"), mode="r")
+    assert "agent_pos" in root["data"] and "state" not in root["data"]
+    delta = root["data/action"][:]
+    np.testing.assert_allclose(poses[:-1, :3, 3] + delta[:-1, :3], poses[1:, :3, 3], atol=1e-6)
+    change = rows_to_poses(np.concatenate([np.zeros((6, 3)), delta[:, 3:9], np.zeros((6, 1))], 1))
+    np.testing.assert_allclose(poses[:-1, :3, :3] @ change[:-1, :3, :3], poses[1:, :3, :3],
+                               atol=1e-5)
+    np.testing.assert_allclose(delta[:-1, 9], widths[1:], atol=1e-7)
+    with pytest.raises(DatasetError, match="action_mode delta: this policy predicts absolute"):
+        read_zarr(tmp_path / "d.zarr")
+    with pytest.raises(GenerationError, match="cannot append agent_pos/absolute"):
+        EpisodeWriter(tmp_path / "d.zarr", 8, append=True, state_key="agent_pos")
+    EpisodeWriter(tmp_path / "a.zarr", 8, state_key="agent_pos").add_episode(points, poses, widths)
+    _, state, _, _ = read_zarr(tmp_path / "a.zarr")
+    np.testing.assert_allclose(state, pose_rows(poses, widths))

@@ -16,6 +16,7 @@ class GenerationConfig:
     oversample: float = 1.25  # voxel_fps: voxel candidates per output point before FPS.
     workspace: tuple[float, ...] = (0.1, 0.9, -0.4, 0.4, -0.01, 0.8)  # base-frame crop x0,x1,y0,y1,z0,z1 (m).
     foreground_threshold: float = 0.01  # depth change (m) vs the empty workspace that is foreground.
+    table_margin: float = 0.0  # drop points less than this (m) above the table top before sampling; 0: keep the table (0.005: what DP3/ManiFlow users crop).
     render_max_faces: int = 0  # decimate S_j above this many faces before ray casting; 0: never.
     chunk_frames: int = 16  # frames composited per jitted call.
     workers: int = 0  # processes that downsample (FPS) while the main one composites; 0: none.

@@ -136,6 +136,16 @@ def workspace_box(box: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
     return box[0::2], box[1::2]
 
 
+def crop_box(config: GenerationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The workspace box of config, its floor raised to config.table_margin above the
+    table top (z = 0 in the base frame) when that is set."""
+    box_min, box_max = workspace_box(config.workspace)
+    if config.table_margin > 0:
+        box_min = box_min.copy()
+        box_min[2] = max(float(box_min[2]), config.table_margin)
+    return box_min, box_max
+
+
 def composite_chunks(frames: SourceFrames,
                      objects: Sequence[tuple[ObjectRenderer, np.ndarray]],
                      offsets: np.ndarray, config: GenerationConfig,
@@ -147,7 +157,7 @@ def composite_chunks(frames: SourceFrames,
     [C], composite depth [C, H, W], base points [C, H*W, 3], keep [C, H*W]) as numpy
     arrays."""
     camera = frames.demo.camera
-    box_min, box_max = workspace_box(config.workspace)
+    box_min, box_max = crop_box(config)
     empty = jnp.asarray(frames.demo.empty_depth, jnp.float32)
     intrinsics = jnp.asarray(camera.intrinsics, jnp.float32)
     c2b = jnp.asarray(camera.T_c2b, jnp.float32)
@@ -222,7 +232,7 @@ def cropped_clouds(depths: np.ndarray, demo, config: GenerationConfig) -> list[n
     camera = demo.camera
     count = len(depths)
     shape = (count, camera.height, camera.width)
-    box_min, box_max = workspace_box(config.workspace)
+    box_min, box_max = crop_box(config)
     depths = np.where(np.isfinite(depths), depths, 0.0).astype(np.float32)
     _, points, keep = composite_frames(
         jnp.asarray(depths), jnp.asarray(demo.empty_depth, jnp.float32),

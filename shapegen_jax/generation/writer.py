@@ -15,6 +15,16 @@ the gripper width (metres). state[t] is the pose at frame t, what the observatio
 action[t] is the pose commanded next, a_{t+1} (the last frame repeats a_{L-1}), the DP3
 real-world convention. With action_is_next=False, action[t] = state[t].
 
+Options for the tools users train with (both default to the layout above):
+  state_key="agent_pos"  the state array is data/agent_pos (DemoGen's and DP3's
+                         real-robot datasets read that name) instead of data/state;
+  action_mode="delta"    action[t] is the change to the next pose instead of the pose:
+                         [dx, dy, dz] = p_{t+1} - p_t in the base frame (metres), then the
+                         6D rotation (first two columns) of R_t^T R_{t+1}, the rotation
+                         change in the EE frame at t, then the width at t+1 (absolute,
+                         metres); the last frame's delta is zero motion. Needs
+                         action_is_next. The layout is in .zattrs "action_layout".
+
 Memory: `add_episode` receives one episode and appends it; nothing from earlier episodes
 is kept, so memory is bounded by one episode however many are written.
 """
@@ -28,8 +38,26 @@ import numpy as np
 import zarr
 from numcodecs import Blosc
 
+from shapegen_jax.errors import GenerationError
+
 POSE_LAYOUT = ["x", "y", "z", "r11", "r21", "r31", "r12", "r22", "r32", "gripper_width"]
 POSE_DIM = len(POSE_LAYOUT)
+DELTA_LAYOUT = ["dx", "dy", "dz", "dr11", "dr21", "dr31", "dr12", "dr22", "dr32",
+                "gripper_width"]
+STATE_KEYS = ("state", "agent_pos")
+ACTION_MODES = ("absolute", "delta")
+
+
+def delta_rows(poses: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """The action_mode "delta" rows (module docstring) of poses [L, 4, 4], widths [L]
+    -> [L, 10] float32."""
+    poses = np.asarray(poses, np.float64)
+    following = np.concatenate([poses[1:], poses[-1:]], 0)
+    change = np.einsum("lji,ljk->lik", poses[:, :3, :3], following[:, :3, :3])
+    widths = np.asarray(widths, np.float64)
+    next_widths = np.concatenate([widths[1:], widths[-1:]])
+    return np.concatenate([following[:, :3, 3] - poses[:, :3, 3], change[:, :, 0],
+                           change[:, :, 1], next_widths[:, None]], 1).astype(np.float32)
 
 
 def pose_rows(poses: np.ndarray, widths: np.ndarray) -> np.ndarray:
@@ -62,13 +90,24 @@ class EpisodeWriter:
 
     def __init__(self, path: Path | str, num_points: int, append: bool = False,
                  chunk_frames: int = 100, action_is_next: bool = True,
-                 compression_level: int = 3):
+                 compression_level: int = 3, state_key: str = "state",
+                 action_mode: str = "absolute"):
         """path: the .zarr directory; append: keep the episodes already there (a partial
         last episode, from a crash, is cut off), else start a new store.
-        chunk_frames: frames per zarr chunk."""
+        chunk_frames: frames per zarr chunk. state_key, action_mode: module docstring."""
+        if state_key not in STATE_KEYS:
+            raise GenerationError(f"state_key: '{state_key}' unknown; use "
+                                  + " or ".join(STATE_KEYS))
+        if action_mode not in ACTION_MODES:
+            raise GenerationError(f"action_mode: '{action_mode}' unknown; use "
+                                  + " or ".join(ACTION_MODES))
+        if action_mode == "delta" and not action_is_next:
+            raise GenerationError("action_mode delta: needs action_is_next (a change to the "
+                                  "next pose)")
         self.path = Path(path)
         self.num_points = int(num_points)
         self.action_is_next = action_is_next
+        self.state_key, self.action_mode = state_key, action_mode
         self.compressor = Blosc(cname="zstd", clevel=compression_level, shuffle=Blosc.SHUFFLE)
         exists = (self.path / ".zgroup").exists()
         self.root = zarr.open_group(str(self.path), mode="a" if append and exists else "w")
@@ -78,19 +117,27 @@ class EpisodeWriter:
             data.zeros("point_cloud", shape=(0, self.num_points, 3),
                        chunks=(chunk_frames, self.num_points, 3), dtype="f4",
                        compressor=self.compressor)
-            for key in ("state", "action"):
+            for key in (state_key, "action"):
                 data.zeros(key, shape=(0, POSE_DIM), chunks=(max(chunk_frames, 1000), POSE_DIM),
                            dtype="f4", compressor=self.compressor)
             meta.zeros("episode_ends", shape=(0,), chunks=(1000,), dtype="i8",
                        compressor=self.compressor)
-            self.root.attrs.update({"state_layout": POSE_LAYOUT, "action_layout": POSE_LAYOUT,
-                                    "action_is_next": action_is_next, "episodes": []})
+            self.root.attrs.update({
+                "state_layout": POSE_LAYOUT, "state_key": state_key, "action_mode": action_mode,
+                "action_layout": DELTA_LAYOUT if action_mode == "delta" else POSE_LAYOUT,
+                "action_is_next": action_is_next, "episodes": []})
+        elif (self.root.attrs.get("state_key", "state"), self.root.attrs.get(
+                "action_mode", "absolute")) != (state_key, action_mode):
+            raise GenerationError(f"{self.path}: holds state_key/action_mode "
+                                  f"{self.root.attrs.get('state_key', 'state')}/"
+                                  f"{self.root.attrs.get('action_mode', 'absolute')}; cannot "
+                                  f"append {state_key}/{action_mode}")
         self._truncate_partial()
 
     def _truncate_partial(self) -> None:
         ends = self.root["meta/episode_ends"][:]
         total = int(ends[-1]) if len(ends) else 0
-        for key in ("point_cloud", "state", "action"):
+        for key in ("point_cloud", self.state_key, "action"):
             array = self.root["data"][key]
             if array.shape[0] != total:
                 array.resize((total,) + array.shape[1:])
@@ -114,12 +161,15 @@ class EpisodeWriter:
         if points.ndim != 3 or points.shape[1:] != (self.num_points, 3):
             raise ValueError(f"points must be [L, {self.num_points}, 3], got {points.shape}")
         state = pose_rows(actions, widths)
-        action = np.concatenate([state[1:], state[-1:]], 0) if self.action_is_next else state
+        if self.action_mode == "delta":
+            action = delta_rows(actions, widths)
+        else:
+            action = np.concatenate([state[1:], state[-1:]], 0) if self.action_is_next else state
         data = self.root["data"]
         # Point clouds first, episode_ends last: a crash in between leaves frames past
         # the last end, which the next append-open cuts off.
         data["point_cloud"].append(points)
-        data["state"].append(state)
+        data[self.state_key].append(state)
         data["action"].append(action)
         episodes = list(self.root.attrs.get("episodes", []))
         episodes.append(json.loads(json.dumps(metadata or {}, default=_jsonable)))

@@ -36,6 +36,7 @@ from shapegen_jax.generation import sampling
 from shapegen_jax.utils.cache import ContentCache, content_key
 
 POINTS_KEY, STATE_KEY, ACTION_KEY = "data/point_cloud", "data/state", "data/action"
+AGENT_POS_KEY = "data/agent_pos"  # the state under DemoGen's name (writer's state_key)
 ENDS_KEY = "meta/episode_ends"
 
 
@@ -78,16 +79,20 @@ def read_zarr(path: str | Path) -> tuple[zarr.Array, np.ndarray, np.ndarray, np.
     if not (path / ".zgroup").is_file():
         raise DatasetError(f"{path}: not a zarr group (no .zgroup)")
     root = zarr.open_group(str(path), mode="r")
-    for key in (POINTS_KEY, STATE_KEY, ACTION_KEY, ENDS_KEY):
+    state_key = STATE_KEY if STATE_KEY in root or AGENT_POS_KEY not in root else AGENT_POS_KEY
+    for key in (POINTS_KEY, state_key, ACTION_KEY, ENDS_KEY):
         if key not in root:
             raise DatasetError(f"{path}: {key}: missing")
-    points, state, action = root[POINTS_KEY], root[STATE_KEY][:], root[ACTION_KEY][:]
+    if root.attrs.get("action_mode", "absolute") != "absolute":
+        raise DatasetError(f"{path}: action_mode {root.attrs['action_mode']}: this policy "
+                           "predicts absolute poses; write the zarr with --action_mode absolute")
+    points, state, action = root[POINTS_KEY], root[state_key][:], root[ACTION_KEY][:]
     ends = np.asarray(root[ENDS_KEY][:], np.int64)
     if points.ndim != 3 or points.shape[2] != 3:
         raise DatasetError(f"{path}: {POINTS_KEY}: shape {list(points.shape)}, expected "
                            "[T, N, 3]")
     total = points.shape[0]
-    for key, array in ((STATE_KEY, state), (ACTION_KEY, action)):
+    for key, array in ((state_key, state), (ACTION_KEY, action)):
         if array.ndim != 2 or array.shape[0] != total:
             raise DatasetError(f"{path}: {key}: shape {list(array.shape)}, expected [{total}, D]")
         bad = ~np.isfinite(array).all(1)

@@ -54,6 +54,8 @@ class GenerateConfig(GenerationConfig):
     scales: tuple[float, ...] = (0.8, 1.0, 1.2)  # bbox diagonals relative to S_a's (appendix).
     include_template: bool = False  # also substitute the library's template shape.
     action_is_next: bool = True  # zarr action[t] = pose at t+1 (DP3), else the pose at t.
+    state_key: str = "state"  # zarr state array: state | agent_pos (DemoGen, DP3 real-robot datasets).
+    action_mode: str = "absolute"  # zarr actions: absolute poses | delta (change to the next pose; generation/writer.py).
     figure: bool = True  # write a PNG/GIF of generated point clouds beside the source's.
 
     def demo_name(self) -> str:
@@ -107,7 +109,8 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(),
     t_plugged = time.perf_counter()
     zarr_path = config.zarr_path(workspace)
     writer = EpisodeWriter(zarr_path, config.num_points, append=config.append,
-                           action_is_next=config.action_is_next)
+                           action_is_next=config.action_is_next, state_key=config.state_key,
+                           action_mode=config.action_mode)
     result = generate_episodes(demo, plugged, object_name, indices, config.scales, writer,
                                config, progress=progress, anchor=anchor)
     seconds_generate = time.perf_counter() - t_plugged
