@@ -63,6 +63,18 @@ def save_policy(folder: Path, policy: Policy, observation: ObservationConfig,
     return folder
 
 
+def policy_record(folder: Path) -> dict:
+    """The policy.json of a policy folder (its configs, normalisers, seed, sources and
+    what the training run added, such as the zarr's point count)."""
+    path = Path(folder) / POLICY_FILE
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing (not a policy folder)")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as error:
+        raise DatasetError(f"{path}: unreadable policy record ({error})") from None
+
+
 def load_policy(folder: Path, inference_steps: int | None = None,
                 expect: ObservationConfig | None = None) -> tuple[Policy, ObservationConfig]:
     """(the Policy, its observation config) from a folder save_policy wrote.
@@ -70,10 +82,8 @@ def load_policy(folder: Path, inference_steps: int | None = None,
     config, or an observation config other than `expect`."""
     folder = Path(folder)
     path = folder / POLICY_FILE
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing (not a policy folder)")
+    record = policy_record(folder)
     try:
-        record = json.loads(path.read_text())
         model = from_dict(PolicyModelConfig, record["model"])
         observation = from_dict(ObservationConfig, record["observation"])
         state_dim = int(record["state_dim"])

@@ -15,7 +15,6 @@ metrics.json, config.json and rollout.png (rollout 0's observations).
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 import time
 
@@ -26,7 +25,7 @@ from shapegen_jax.errors import ConfigError, MissingInputError
 from shapegen_jax.evaluation.closed_loop import PolicyController, rollout_cases
 from shapegen_jax.evaluation.heldout import held_out_shapes
 from shapegen_jax.generation.config import GenerationConfig
-from shapegen_jax.policy.store import POLICY_FILE, load_policy
+from shapegen_jax.policy.store import POLICY_FILE, load_policy, policy_record
 from shapegen_jax.runs import inputs
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes import procedural
@@ -94,8 +93,8 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
     figure_clouds = None
     for folder in folders:
         policy, observation = load_policy(folder, config.inference_steps or None)
-        record = json.loads((folder / POLICY_FILE).read_text())
-        generation = GenerationConfig(num_points=int(record.get("stored_points", 8192)))
+        generation = GenerationConfig(
+            num_points=int(policy_record(folder).get("stored_points", 8192)))
         controller = PolicyController(policy, observation, generation, views,
                                       jax.random.PRNGKey(config.seed))
         began = time.perf_counter()
