@@ -68,7 +68,8 @@ class Check:
         return out
 
 
-def _rotation_angles_deg(relative: np.ndarray) -> np.ndarray:
+def rotation_angles_deg(relative: np.ndarray) -> np.ndarray:
+    """Angles (deg) [...] of rotations [..., 3, 3] (or the rotation part of [..., 4, 4])."""
     cos = (np.trace(relative[..., :3, :3], axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
@@ -80,7 +81,7 @@ def pose_jumps(name: str, poses: np.ndarray, frame_times: np.ndarray, bounds: Bo
     dt = np.maximum(np.diff(frame_times), 1e-9)
     relative = transforms.invert(poses[:-1]) @ poses[1:]
     speed = np.linalg.norm(poses[1:, :3, 3] - poses[:-1, :3, 3], axis=-1) / dt
-    angular = _rotation_angles_deg(relative) / dt
+    angular = rotation_angles_deg(relative) / dt
     ratio = np.maximum(speed / bounds.max_speed, angular / bounds.max_angular_speed)
     t = int(np.argmax(ratio)) if len(ratio) else 0
     worst = float(ratio[t]) if len(ratio) else 0.0

@@ -24,9 +24,6 @@ from shapegen_jax.ingest import lab_layout as lab
 from shapegen_jax.ingest.timing import resample
 from shapegen_jax.shapes import mesh_io
 
-UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-
-
 @dataclasses.dataclass(frozen=True)
 class ExportOptions:
     """How the exported recording differs from the demo folder's conventions."""
@@ -79,9 +76,9 @@ def export_lab(demo: SourceDemo, out: Path, options: ExportOptions = ExportOptio
     """Writes `demo` in the lab layout under `out` (replaced if it exists). Returns the
     LabRecording that names every file, plus `out/annotation_scan.json`: the demo's
     annotation in the scan's frame and units, as a user clicks it on the scan."""
-    if options.mesh_units not in UNITS:
+    if options.mesh_units not in lab.MESH_UNITS:
         raise RecordingError(f"mesh_units: '{options.mesh_units}' unknown; use "
-                             + ", ".join(UNITS))
+                             + ", ".join(lab.MESH_UNITS))
     out = Path(out)
     if out.exists():
         shutil.rmtree(out)
@@ -101,7 +98,7 @@ def export_lab(demo: SourceDemo, out: Path, options: ExportOptions = ExportOptio
     rng = np.random.default_rng(options.seed)
     to_scan = scan_frame(options)                    # canonical -> metric scan frame
     from_scan = transforms.invert(to_scan)
-    unit = UNITS[options.mesh_units]
+    unit = lab.MESH_UNITS[options.mesh_units]
     meshes, categories = {}, {}
     for name, obj in demo.objects.items():
         shutil.copytree(demo.root / MASKS_DIR / name, out / "masks" / name)

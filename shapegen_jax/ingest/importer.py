@@ -45,7 +45,6 @@ from shapegen_jax.geometry.raycast import ObjectRenderer
 from shapegen_jax.ingest import checks as C
 from shapegen_jax.ingest import lab_layout as lab
 from shapegen_jax.ingest import timing
-from shapegen_jax.ingest.export import UNITS
 from shapegen_jax.ingest.figures import report_figure
 from shapegen_jax.shapes import mesh_io
 
@@ -75,9 +74,9 @@ class ImportOptions:
         if self.quat_order not in lab.QUAT_ORDERS:
             raise ConfigError(f"quat_order: '{self.quat_order}' unknown; use "
                               + " or ".join(lab.QUAT_ORDERS))
-        if self.mesh_units not in (*UNITS, AUTO):
+        if self.mesh_units not in (*lab.MESH_UNITS, AUTO):
             raise ConfigError(f"mesh_units: '{self.mesh_units}' unknown; use "
-                              + ", ".join((*UNITS, AUTO)))
+                              + ", ".join((*lab.MESH_UNITS, AUTO)))
         if self.robot_units not in ("m", "mm"):
             raise ConfigError(f"robot_units: '{self.robot_units}' unknown; use m or mm")
         if self.time_offset != AUTO:
@@ -192,9 +191,9 @@ def _iou(renderer: ObjectRenderer, pose: np.ndarray, mask: np.ndarray) -> float:
 def _up_rotation(up: np.ndarray) -> tuple[np.ndarray, str]:
     """[3, 3] rotation taking the file direction `up` [3] to +z, and how it was chosen
     (an axis name when `up` is within UP_SNAP_DEG of one)."""
-    axes = {"x": [1, 0, 0], "-x": [-1, 0, 0], "y": [0, 1, 0], "-y": [0, -1, 0],
-            "z": [0, 0, 1], "-z": [0, 0, -1]}
-    name, axis = max(axes.items(), key=lambda kv: float(np.dot(kv[1], up)))
+    name = max(("x", "-x", "y", "-y", "z", "-z"),
+               key=lambda n: float(mesh_io.axis_vector(n) @ up))
+    axis = mesh_io.axis_vector(name)
     if np.degrees(np.arccos(np.clip(np.dot(axis, up), -1, 1))) <= UP_SNAP_DEG:
         return mesh_io.canonical_rotation(name, None), name
     z = np.array([0.0, 0.0, 1.0])
@@ -219,12 +218,7 @@ def _load_object(name: str, recording: lab.LabRecording, frames: _Frames, T_c2b:
     pose_dir = lab.pose_folder(recording.poses, name, single=len(recording.meshes) == 1)
     pose_paths = _matched(lab.frame_files(pose_dir, ".txt"), frames.stems, pose_dir, "pose")
     file_poses = np.stack([lab.read_matrix_txt(p) for p in pose_paths])
-    rigidity = np.abs(np.einsum("nji,njk->nik", file_poses[:, :3, :3], file_poses[:, :3, :3])
-                      - np.eye(3)).max((1, 2))
-    if np.any(rigidity > 1e-4):
-        t = int(np.argmax(rigidity))
-        raise RecordingError(f"{pose_paths[t]}: not a rigid transform (|R^T R - I| = "
-                             f"{rigidity[t]:.3g})")
+    lab.check_rigid(file_poses, lambda t: str(pose_paths[t]))
     path = recording.meshes[name]
     try:
         raw = mesh_io.load_mesh(path)
@@ -240,7 +234,7 @@ def _load_object(name: str, recording: lab.LabRecording, frames: _Frames, T_c2b:
         # (R, t / f), so one renderer serves every unit.
         renderer = ObjectRenderer(raw, K, W, H)
         overlaps = {}
-        for unit, factor in UNITS.items():
+        for unit, factor in lab.MESH_UNITS.items():
             pose = file_poses[0].copy()
             pose[:3, 3] /= factor
             overlaps[unit] = _iou(renderer, pose, masks[0])
@@ -250,7 +244,7 @@ def _load_object(name: str, recording: lab.LabRecording, frames: _Frames, T_c2b:
     else:
         units = options.mesh_units
         conventions["mesh_units"] = {"value": units, "how": "given"}
-    scale = UNITS[units]
+    scale = lab.MESH_UNITS[units]
     metric = trimesh.Trimesh(np.asarray(raw.vertices) * scale, raw.faces, process=False)
 
     # Up: the object stands on the table at frame 0, so base +z seen in the mesh frame.
@@ -431,8 +425,7 @@ def import_recording(recording: lab.LabRecording, out: Path,
     log(f"frames: {L} ({frames.depth.shape[2]}x{frames.depth.shape[1]}), camera "
         f"{frames.times[0]:.3f}-{frames.times[-1]:.3f} s; depth x {options.depth_scale} m")
     T_c2b = lab.read_handeye(Path(recording.handeye), options.quat_order)
-    if np.abs(T_c2b[:3, :3].T @ T_c2b[:3, :3] - np.eye(3)).max() > 1e-4:
-        raise RecordingError(f"{recording.handeye}: not a rigid transform")
+    lab.check_rigid(T_c2b[None], lambda _: str(recording.handeye))
     empty_raw = lab.read_png(Path(recording.empty_depth))
     if empty_raw.dtype != np.uint16 or empty_raw.shape != frames.depth.shape[1:]:
         raise RecordingError(f"{recording.empty_depth}: must be uint16 "

@@ -41,10 +41,12 @@ import cv2
 import numpy as np
 import yaml
 
+from shapegen_jax.demo.schema import RIGIDITY_TOLERANCE, rigidity_errors
 from shapegen_jax.errors import RecordingError
 from shapegen_jax.geometry import transforms
 
 QUAT_ORDERS = ("wxyz", "xyzw")
+MESH_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}  # metres per unit of a scan file
 CAM_K_FILE = "cam_K.txt"
 TIMESTAMPS_FILE = "timestamps.txt"
 RGB_DIR, DEPTH_DIR, OB_IN_CAM_DIR = "rgb", "depth", "ob_in_cam"
@@ -71,6 +73,16 @@ def rotation_to_quaternion(rotation: np.ndarray, order: str) -> np.ndarray:
     _check_order(order)
     q = transforms.matrix_to_quaternion(rotation)
     return q if order == "wxyz" else np.concatenate([q[..., 1:], q[..., :1]], -1)
+
+
+def check_rigid(poses: np.ndarray, where) -> None:
+    """RecordingError "<where(t)>: not a rigid transform ..." for the first of
+    poses [N, 4, 4] that the demo loader would refuse (schema.rigidity_errors)."""
+    errors = rigidity_errors(poses)
+    if not np.all(errors < RIGIDITY_TOLERANCE):
+        t = int(np.argmax(~(errors < RIGIDITY_TOLERANCE)))
+        raise RecordingError(f"{where(t)}: not a rigid transform (rigidity error "
+                             f"{errors[t]:.3g} > {RIGIDITY_TOLERANCE:g})")
 
 
 # ----------------------------------------------------------------------------- frames
@@ -212,11 +224,7 @@ def _checked_log(path: Path, times, poses, widths) -> RobotLog:
     if np.any(steps <= 0):
         raise RecordingError(f"{path}: timestamps must increase; row {int(np.argmax(steps <= 0)) + 1} "
                              "does not")
-    rigidity = np.abs(np.einsum("nji,njk->nik", poses[:, :3, :3], poses[:, :3, :3])
-                      - np.eye(3)).max((1, 2))
-    if np.any(rigidity > 1e-4):
-        raise RecordingError(f"{path}: row {int(np.argmax(rigidity > 1e-4))}: the pose is not "
-                             f"a rotation (|R^T R - I| = {rigidity.max():.3g})")
+    check_rigid(poses, lambda t: f"{path}: row {t}")
     return RobotLog(times=np.asarray(times, np.float64), poses=np.asarray(poses, np.float64),
                     widths=np.asarray(widths, np.float64), source=str(path))
 

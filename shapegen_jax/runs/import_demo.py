@@ -24,6 +24,7 @@ import numpy as np
 
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import ConfigError
+from shapegen_jax.ingest.checks import rotation_angles_deg
 from shapegen_jax.ingest.export import ExportOptions, export_lab
 from shapegen_jax.ingest.importer import REPORT_FIGURE, ImportOptions, import_recording
 from shapegen_jax.ingest.lab_layout import LabRecording
@@ -110,8 +111,7 @@ def roundtrip_errors(source, imported, true_offset: float, estimated_offset: flo
     out["action_error_mm_max"] = float(1000 * np.linalg.norm(
         imported.actions[:, :3, 3] - source.actions[:, :3, 3], axis=-1).max())
     relative = np.einsum("nji,njk->nik", imported.actions[:, :3, :3], source.actions[:, :3, :3])
-    cos = np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1, 1)
-    out["action_rotation_error_deg_max"] = float(np.degrees(np.arccos(cos)).max())
+    out["action_rotation_error_deg_max"] = float(rotation_angles_deg(relative).max())
     out["gripper_error_mm_max"] = float(1000 * np.abs(imported.gripper - source.gripper).max())
     out["time_offset_error_s"] = float(abs(estimated_offset - true_offset))
     out["time_offset_error_frames"] = float(abs(estimated_offset - true_offset)
