@@ -5,7 +5,7 @@
     python experiments/train_policy.py --quick        # tiny model, 40 steps
 
 Writes <out>/seed_<s>/{policy.json, params.msgpack} per seed, and metrics.json
-(training seconds, losses, held-out action MSE) and config.json to --out_dir.
+(training seconds, losses, held-out EE position error) and config.json to --out_dir.
 """
 
 from shapegen_jax.runs import train_policy
@@ -23,10 +23,10 @@ def main(argv):
           f"({metrics['windows']} windows), {metrics['num_params']} parameters each: "
           f"{metrics['seconds_train']:.1f} s ({1000 * metrics['seconds_per_step']:.0f} ms/step)")
     for seed, entry in metrics["policies"].items():
-        mse = entry.get("heldout_action_mse")
+        error = entry.get("heldout_position_error_mm")
         print(f"  seed {seed}: flow {entry['flow_loss']:.3g}, consistency "
               f"{entry['consistency_loss']:.3g}"
-              + (f", held-out action MSE {mse:.3g}" if mse is not None else "")
+              + (f", held-out EE position error {error:.1f} mm" if error is not None else "")
               + f" -> {entry['folder']}")
 
 

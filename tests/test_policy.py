@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import zarr
 
-from shapegen_jax.errors import DatasetError, GenerationError
-from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view
+from shapegen_jax.errors import ConfigError, DatasetError, GenerationError
+from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view, jittered
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.writer import EpisodeWriter, pose_rows, rows_to_poses
 from shapegen_jax.geometry.transforms import rot_y, rot_z
 from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
-from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, policy_points,
-                                         read_zarr, window_indices)
+from shapegen_jax.policy.dataset import (ObservationConfig, action_chunks, in_points_frame,
+                                         load_episodes, policy_points, read_zarr,
+                                         window_indices)
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.policy.store import load_policy, save_policy
@@ -137,11 +138,11 @@ def test_fresh_policy_predicts_zero_velocity():
 def tiny_data(seed, frames=30, num_points=16):
     rng = np.random.default_rng(seed)
     ends = np.array([frames // 2, frames])
+    windows = window_indices(ends, TINY_FIT.horizon, TINY_FIT.pad_before, TINY_FIT.pad_after)
+    action = rng.uniform(-1, 1, (frames, 10)).astype(np.float32)
     return PolicyData(points=rng.normal(size=(frames, num_points, 3)).astype(np.float32),
                       state=rng.uniform(-1, 1, (frames, 10)).astype(np.float32),
-                      action=rng.uniform(-1, 1, (frames, 10)).astype(np.float32),
-                      windows=window_indices(ends, TINY_FIT.horizon, TINY_FIT.pad_before,
-                                             TINY_FIT.pad_after))
+                      windows=windows, chunks=action[windows])
 
 
 def test_population_equals_separate_runs():
@@ -172,7 +173,7 @@ def test_padded_rows_sample_only_their_own_windows():
     sample = jax.jit(objective.sample)
     drawn = np.concatenate([np.asarray(sample(row, jax.random.PRNGKey(0), s)["actions"])
                             for s in range(20)])                      # [20 B, Tp, A]
-    valid = short.action[short.windows]                               # [W, Tp, A]
+    valid = short.chunks                                              # [W, Tp, A]
     matches = (np.abs(drawn[:, None] - valid[None]).max((2, 3)) == 0).any(1)
     assert matches.all()
 
@@ -308,3 +309,61 @@ def test_writer_state_key_and_delta_actions(tmp_path):
     EpisodeWriter(tmp_path / "a.zarr", 8, state_key="agent_pos").add_episode(points, poses, widths)
     _, state, _, _ = read_zarr(tmp_path / "a.zarr")
     np.testing.assert_allclose(state, pose_rows(poses, widths))
+
+
+def test_relative_chunks_and_the_policy_adds_the_anchor_back():
+    """Relative targets are the absolute rows minus the current state's pose columns
+    (the width stays absolute); a relative policy's chunks are an absolute policy's
+    (same weights, same normalised output) plus that anchor."""
+    rng = np.random.default_rng(3)
+    state = rng.uniform(-1, 1, (20, 10)).astype(np.float32)
+    action = rng.uniform(-1, 1, (20, 10)).astype(np.float32)
+    windows = window_indices(np.array([20]), 4, 1, 1)
+    absolute = action_chunks(action, state, windows, 2, "absolute")
+    relative = action_chunks(action, state, windows, 2, "relative")
+    anchor = state[windows[:, 1]]
+    np.testing.assert_allclose(relative[..., :9], absolute[..., :9] - anchor[:, None, :9],
+                               atol=1e-6)
+    np.testing.assert_array_equal(relative[..., 9], absolute[..., 9])
+    with pytest.raises(DatasetError, match="action_frame: relative needs"):
+        action_chunks(action[:, :7], state[:, :7], windows, 2, "relative")
+    with pytest.raises(DatasetError, match="action_frame: unknown 'sideways'"):
+        action_chunks(action, state, windows, 2, "sideways")
+    policy = tiny_policy()
+    moved = dataclasses.replace(policy, action_frame="relative")
+    points = rng.normal(size=(3, 2, 16, 3)).astype(np.float32)
+    states = rng.uniform(0, 0.5, (3, 2, 10)).astype(np.float32)
+    key = jax.random.PRNGKey(1)
+    difference = np.asarray(predict_chunks(moved, points, states, key)) - np.asarray(
+        predict_chunks(policy, points, states, key))
+    expected = np.broadcast_to(states[:, -1:] * np.r_[np.ones(9), 0.0], difference.shape)
+    np.testing.assert_allclose(difference, expected, atol=1e-5)
+
+
+def test_gripper_points_frame_follows_the_end_effector(tmp_path):
+    """points_frame gripper: each stored frame's cloud minus that frame's EE position,
+    in the dataset and in the controller alike (in_points_frame)."""
+    points = np.random.default_rng(0).uniform(-1, 1, (4, 8, 3)).astype(np.float32)
+    ee = np.arange(12, dtype=np.float32).reshape(4, 3)
+    base = ObservationConfig(num_points=8)
+    gripper = ObservationConfig(num_points=8, points_frame="gripper")
+    np.testing.assert_array_equal(in_points_frame(points, ee, base), points)
+    np.testing.assert_allclose(in_points_frame(points, ee, gripper), points - ee[:, None])
+    with pytest.raises(ConfigError, match="points_frame: unknown 'camera'"):
+        ObservationConfig(points_frame="camera")
+
+
+def test_jittered_reset_stays_within_its_bounds():
+    """A full reset moves the start pose by at most the shift in x and y and turns it
+    about the vertical by at most the yaw; height and tilt are kept."""
+    pose = np.eye(4)
+    pose[:3, 3] = [0.4, 0.1, 0.02]
+    case = RolloutCase(task="hang_mug", camera=None, layout=None, obj=None, start_pose=pose,
+                       static={}, start_action=np.eye(4), start_width=0.08, max_steps=3)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        moved = jittered(case, rng, 0.002, 1.0).start_pose
+        assert np.all(np.abs(moved[:2, 3] - pose[:2, 3]) <= 0.002) and moved[2, 3] == 0.02
+        yaw = np.degrees(np.arctan2(moved[1, 0], moved[0, 0]))
+        assert abs(yaw) <= 1.0 and np.allclose(moved[2, :3], [0, 0, 1])
+        np.testing.assert_allclose(moved[:3, :3] @ moved[:3, :3].T, np.eye(3), atol=1e-12)

@@ -136,3 +136,26 @@ def test_table_bad_task_is_one_line(workspace):
                             text=True, timeout=120)
     assert result.returncode == 1
     assert result.stderr.strip().splitlines()[-1].startswith("ConfigError: eval.tasks")
+
+
+def test_policy_tables_quick(workspace):
+    """table_main then table_sr_variance with --quick in one workspace: the main table's
+    cells have the promised layout, and the SR-variance run reuses its hang_mug policies
+    (no second training) and judges every repeat."""
+    run_script(workspace, "table_main.py", "--quick", "--out_dir", "main")
+    main = json.loads((workspace / "main" / "metrics.json").read_text())
+    for policy in ("source", "shapegen"):
+        cell = main["tasks"]["hang_mug"][policy]
+        assert cell["total"] == 1 and cell["per_seed"] == [cell["success"]]
+        assert sum(cell["per_instance"]) == cell["success"]
+    assert main["seconds_train_per_policy"] > 0 and main["inference_ms_per_chunk"] > 0
+    assert (workspace / "main" / "table.png").is_file()
+    again = run_script(workspace, "table_main.py", "--quick", "--out_dir", "main")
+    assert json.loads((workspace / "main" / "metrics.json").read_text())[
+        "seconds_train_per_policy"] is None, again.stdout   # policies and cells reused
+    out = run_script(workspace, "table_sr_variance.py", "--quick", "--out_dir", "variance")
+    assert "policy:" not in out.stderr                       # no training progress bar
+    rows = json.loads((workspace / "variance" / "metrics.json").read_text())["rows"]
+    for policy in ("source", "shapegen"):
+        assert [p["total"] for p in rows[policy]["per_position"]] == [2]
+        assert rows[policy]["repeatable_positions"] in (0, 1)

@@ -9,8 +9,8 @@ Observation of a rendered frame (the same path as a generated frame):
      workspace box, as generation crops its composites;
   2. generation/sampling.downsample to the zarr's point count (GenerationConfig), as the
      writer stored it;
-  3. policy/dataset.policy_points: the crop above the table and FPS to N_pol, as the
-     policy's dataset processed the stored cloud.
+  3. policy/dataset.policy_points and in_points_frame: the crop above the table, FPS to
+     N_pol and the points' frame, as the policy's dataset processed the stored cloud.
 The state is the zarr's pose row (writer.pose_rows) of the EE pose and width.
 
 Acting: one jitted call for the whole batch (policy/inference.predict_chunks); the
@@ -34,11 +34,12 @@ from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import cropped_clouds
 from shapegen_jax.generation.writer import pose_rows, rows_to_poses
-from shapegen_jax.policy.dataset import ObservationConfig, policy_points
+from shapegen_jax.policy.dataset import ObservationConfig, in_points_frame, policy_points
 from shapegen_jax.policy.inference import Policy, predict_chunks
+from shapegen_jax.visualization.figures import point_sets_figure
 from shapegen_jax.world.recording import load_world
 from shapegen_jax.world.replay import ReplayObject
-from shapegen_jax.world.rollout import RolloutCase
+from shapegen_jax.world.rollout import RolloutCase, run_rollouts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,20 +62,30 @@ class PolicyController:
     """world.rollout.Controller of a trained policy (module docstring)."""
 
     def __init__(self, policy: Policy, observation: ObservationConfig,
-                 generation: GenerationConfig, views: Sequence[CameraView], key: jax.Array):
+                 generation: GenerationConfig, views: Sequence[CameraView], key: jax.Array,
+                 depth_noise: float = 0.0):
         self.policy, self.observation, self.generation = policy, observation, generation
         self.views = list(views)
         self.key = key
+        # Sensor noise (m, std of each valid pixel's depth): the SR-variance table's
+        # "small variations" between resets.
+        self.depth_noise = float(depth_noise)
+        self.noise = np.random.default_rng(int(jax.random.randint(key, (), 0, 2 ** 30)))
         self.frames = 0
         self.inference_seconds: list[float] = []   # per act call (one chunk for the batch)
         self.first_clouds: list[np.ndarray] = []   # rollout 0's observations, for figures
 
     def observe(self, index: int, frame, ee_pose: np.ndarray, width: float):
-        cloud = cropped_clouds(frame.depth[None], self.views[index], self.generation)[0]
+        depth = frame.depth
+        if self.depth_noise > 0:
+            depth = np.where(depth > 0, depth + self.noise.normal(0.0, self.depth_noise,
+                                                                  depth.shape), depth)
+        cloud = cropped_clouds(depth[None], self.views[index], self.generation)[0]
         cfg = self.generation
         stored = sampling.downsample(cloud, cfg.num_points, cfg.sampling, cfg.oversample,
                                      seed=self.frames)
-        points = policy_points(stored[None], self.observation, seed=self.frames)[0]
+        points = in_points_frame(policy_points(stored[None], self.observation, seed=self.frames),
+                                 ee_pose[None, :3, 3], self.observation)[0]
         self.frames += 1
         if index == 0:
             self.first_clouds.append(points)
@@ -117,3 +128,59 @@ def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: floa
                                      max_steps=int(round(max_steps_factor * demo.num_frames))))
             views.append(camera_view(world))
     return cases, views
+
+
+def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_points: int,
+                    cases: Sequence[RolloutCase], views: Sequence[CameraView],
+                    shape_names: Sequence, layout_names: Sequence, key: jax.Array,
+                    depth_noise: float = 0.0) -> tuple[dict, list[np.ndarray]]:
+    """One policy on a table cell (rollout_cases' shape-major cases): (its entry,
+    rollout 0's observations). The entry has success and total, per_instance and
+    per_layout successes, failure reasons, every rollout's verdict, rollouts per
+    second and the median inference ms per chunk (the first call, which compiles,
+    left out)."""
+    generation = GenerationConfig(num_points=int(stored_points))
+    controller = PolicyController(policy, observation, generation, views, key, depth_noise)
+    began = time.perf_counter()
+    results = run_rollouts(cases, controller, policy.obs_horizon, policy.n_action_steps)
+    seconds = time.perf_counter() - began
+    success = np.array([r.success for r in results]).reshape(len(shape_names),
+                                                             len(layout_names))
+    reasons = [r.verdict.reason for r in results]
+    pairs = [(s, d) for s in shape_names for d in layout_names]
+    entry = {"success": int(success.sum()), "total": int(success.size),
+             "per_instance": success.sum(1).tolist(), "per_layout": success.sum(0).tolist(),
+             "reasons": {k: reasons.count(k) for k in sorted(set(reasons), key=str)},
+             "rollouts": [{"shape": s, "layout": d, "success": bool(r.success),
+                           "reason": r.verdict.reason, "steps": len(r.actions)}
+                          for (s, d), r in zip(pairs, results)],
+             "seconds": seconds, "rollouts_per_second": len(results) / seconds,
+             "inference_ms_per_chunk": 1000 * float(np.median(
+                 controller.inference_seconds[1:] or controller.inference_seconds))}
+    return entry, controller.first_clouds
+
+
+def rollout_figure(clouds: Sequence[np.ndarray], path) -> None:
+    """Four of a rollout's observations [N, 3] (evenly spaced in time) as a PNG,
+    coloured by height above the table, so the gripper and the lifted object stand out."""
+    picks = np.unique(np.linspace(0, len(clouds) - 1, 4).round().astype(int))
+    chosen = [clouds[i] for i in picks]
+    colors = [np.stack([h, 0.3 + 0.0 * h, 1.0 - h], -1) for h in
+              (np.clip(c[:, 2] / max(float(c[:, 2].max()), 1e-6), 0, 1) for c in chosen)]
+    point_sets_figure(chosen, colors, [f"rollout 0, observation {i}" for i in picks], path,
+                      size=6.0)
+
+
+def jittered(case: RolloutCase, rng: np.random.Generator, shift: float = 0.002,
+             yaw_deg: float = 1.0) -> RolloutCase:
+    """The case after a "full reset": the object's start pose moved by up to `shift`
+    (m) along x and y and turned by up to yaw_deg about the vertical through its origin
+    (uniform), as a person putting it back on its mark would."""
+    angle = np.deg2rad(rng.uniform(-yaw_deg, yaw_deg))
+    c, s = np.cos(angle), np.sin(angle)
+    turn = np.eye(4)
+    turn[:2, :2] = [[c, -s], [s, c]]
+    pose = np.asarray(case.start_pose, float).copy()
+    pose[:3, :3] = turn[:3, :3] @ pose[:3, :3]
+    pose[:2, 3] += rng.uniform(-shift, shift, 2)
+    return dataclasses.replace(case, start_pose=pose)

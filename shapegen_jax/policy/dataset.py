@@ -5,7 +5,8 @@ windows with DP3's sampler semantics as precomputed index arrays.
     episodes = load_episodes(["generated/hang_mug_0.zarr"], ObservationConfig(128))
     windows = window_indices(episodes.episode_ends, horizon=16, pad_before=1, pad_after=7)
     points = episodes.points[windows[:, :2]]        # [W, To, N_pol, 3]
-    actions = episodes.action[windows]              # [W, Tp, A]
+    chunks = action_chunks(episodes.action, episodes.state, windows, 2, "relative")
+                                                    # [W, Tp, A] targets
 
 Observation processing (the same for training data and closed-loop rollouts):
   1. workspace crop above the table: points lower than `crop_margin` above the table top
@@ -14,12 +15,27 @@ Observation processing (the same for training data and closed-loop rollouts):
      the mug, gripper and rack (DP3's and ManiFlow's users crop it too);
   2. farthest-point sampling to N_pol points (generation/sampling.py; fewer points are
      padded by repeating).
+  3. with points_frame "gripper", each cloud is translated by minus that frame's EE
+     position (the state's first three columns), so the policy sees the object where
+     it is relative to the fingers, whatever the layout.
 Step 2 is done once per stored frame at load time and cached by content.
 
 Sampler (DP3's SequenceSampler): an episode of L frames yields windows starting at
 -pad_before .. L - horizon + pad_after (inclusive); a window's slots before the episode
 repeat its first frame and slots after it its last. With To = 2 and n_action_steps = 8
 DP3 sets pad_before = To - 1 and pad_after = n_action_steps - 1.
+
+Action frames (`action_chunks`): "absolute" targets are the zarr's action rows of the
+window, as DP3 and ManiFlow train; "relative" ones are those rows minus the state row
+of the window's current frame (To - 1) on the position and rotation columns (the
+writer's state and action rows share one layout: position, two rotation columns,
+width), and the policy adds the current state back when it acts. The width stays
+absolute: it is a level (open, pre-grasp, closed), and offsets from a commanded width
+fed back as state would drift like a random walk. A chunk relative to where the gripper is
+spans centimetres instead of the workspace, so the normaliser's [-1, 1] resolves
+millimetres, and the network need not copy the state through itself to its output
+(UMI's relative trajectories make the same choice). Measured on hang_mug in
+runs/table_main.py's README section.
 """
 
 from __future__ import annotations
@@ -31,13 +47,18 @@ from typing import Sequence
 import numpy as np
 import zarr
 
-from shapegen_jax.errors import DatasetError
+from shapegen_jax.errors import ConfigError, DatasetError
 from shapegen_jax.generation import sampling
+from shapegen_jax.training.fit_policy import ACTION_FRAMES
 from shapegen_jax.utils.cache import ContentCache, content_key
 
 POINTS_KEY, STATE_KEY, ACTION_KEY = "data/point_cloud", "data/state", "data/action"
 AGENT_POS_KEY = "data/agent_pos"  # the state under DemoGen's name (writer's state_key)
 ENDS_KEY = "meta/episode_ends"
+POSE_ROW_WIDTH = 10  # writer.pose_rows: position, two rotation columns, width
+# Relative chunks subtract the current position and rotation columns, not the width.
+RELATIVE_COLUMNS = np.array([1.0] * 9 + [0.0], np.float32)
+POINTS_FRAMES = ("base", "gripper")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +68,12 @@ class ObservationConfig:
     num_points: int = 128  # N_pol points per frame (paper: 8192; CPU default 128).
     crop_margin: float = 0.005  # m above the table top below which points are dropped (0: no crop).
     method: str = "fps"  # downsampling to N_pol: fps | voxel_fps | random (generation/sampling.py).
+    points_frame: str = "base"  # base | gripper: each cloud minus that frame's EE position (state columns 0-2).
+
+    def __post_init__(self):
+        if self.points_frame not in POINTS_FRAMES:
+            raise ConfigError(f"points_frame: unknown '{self.points_frame}'; known: "
+                               + ", ".join(POINTS_FRAMES))
 
 
 @dataclasses.dataclass
@@ -117,6 +144,15 @@ def policy_points(clouds: np.ndarray, config: ObservationConfig, seed: int = 0) 
     return out
 
 
+def in_points_frame(points: np.ndarray, ee_positions: np.ndarray,
+                    config: ObservationConfig) -> np.ndarray:
+    """Step 3 of the observation processing: points [T, N, 3], ee_positions [T, 3] ->
+    [T, N, 3] float32."""
+    if config.points_frame == "gripper":
+        points = points - np.asarray(ee_positions, np.float32)[:, None, :]
+    return points.astype(np.float32)
+
+
 def _processed_points(path: Path, points: zarr.Array, state: np.ndarray,
                       config: ObservationConfig, cache_dir: Path | None) -> np.ndarray:
     def compute() -> np.ndarray:
@@ -147,8 +183,9 @@ def load_episodes(paths: Sequence[str | Path], config: ObservationConfig,
         elif (state.shape[1], action.shape[1]) != widths[:2]:
             raise DatasetError(f"{path}: state/action widths {state.shape[1]}/{action.shape[1]} "
                                f"differ from {widths[2]}'s {widths[0]}/{widths[1]}")
-        parts.append((_processed_points(Path(path), points, state, config, cache_dir),
-                      state, action, ends, str(path)))
+        processed = _processed_points(Path(path), points, state, config, cache_dir)
+        parts.append((in_points_frame(processed, state[:, :3], config), state, action, ends,
+                      str(path)))
     offsets = np.cumsum([0] + [len(p[1]) for p in parts])[:-1]
     return Episodes(points=np.concatenate([p[0] for p in parts]),
                     state=np.concatenate([p[1] for p in parts]),
@@ -174,3 +211,27 @@ def window_indices(episode_ends: np.ndarray, horizon: int, pad_before: int,
         raise DatasetError(f"policy data: no episode is long enough for a window of "
                            f"{horizon} frames (pad {pad_before} + {pad_after})")
     return np.concatenate(windows).astype(np.int32)
+
+
+def action_chunks(action: np.ndarray, state: np.ndarray, windows: np.ndarray,
+                  obs_horizon: int, frame: str) -> np.ndarray:
+    """The training targets of every window (module docstring): action [T, A], state
+    [T, S], windows [W, Tp] -> [W, Tp, A] float32, `frame` absolute or relative (to
+    the state at slot obs_horizon - 1)."""
+    if frame not in ACTION_FRAMES:
+        raise DatasetError(f"action_frame: unknown '{frame}'; known: " + ", ".join(ACTION_FRAMES))
+    chunks = action[windows]
+    if frame == "absolute":
+        return chunks.astype(np.float32)
+    if state.shape[1] != POSE_ROW_WIDTH or action.shape[1] != POSE_ROW_WIDTH:
+        raise DatasetError(f"action_frame: relative needs the writer's pose rows ({POSE_ROW_WIDTH} "
+                           f"columns) as state and action, got {state.shape[1]} and "
+                           f"{action.shape[1]}; train with --fit_action_frame absolute")
+    return (chunks - relative_anchor(state[windows[:, obs_horizon - 1]])[:, None]).astype(
+        np.float32)
+
+
+def relative_anchor(state):
+    """What a relative chunk is measured from: the state rows [..., 10] with the width
+    column zeroed (the width stays absolute) -> [..., 10] (numpy or jnp)."""
+    return state * RELATIVE_COLUMNS

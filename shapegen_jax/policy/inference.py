@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
+from shapegen_jax.policy.dataset import relative_anchor
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.training.fit_policy import apply_batch
 
@@ -33,6 +34,8 @@ class Policy:
       obs_horizon, horizon, n_action_steps: To, Tp and the actions executed per chunk.
       num_points: N_pol the observation must have.
       inference_steps: Euler steps per chunk.
+      action_frame: "absolute", or "relative": chunks are offsets from the state of
+        the current (last observed) frame (policy/dataset.py).
     """
 
     model: PolicyModelConfig
@@ -44,6 +47,7 @@ class Policy:
     n_action_steps: int
     num_points: int
     inference_steps: int = 2
+    action_frame: str = "absolute"
 
 
 @functools.lru_cache(maxsize=8)
@@ -67,10 +71,14 @@ def _sampler(model: PolicyModelConfig, steps: int):
 
 
 def predict_chunks(policy: Policy, points, state, key) -> jnp.ndarray:
-    """points [B, To, N, 3], state [B, To, S] (raw) -> actions [B, Tp, A] (raw units)."""
+    """points [B, To, N, 3], state [B, To, S] (raw) -> actions [B, Tp, A] (raw units,
+    absolute whatever the policy's action frame)."""
     noise = jax.random.normal(key, (points.shape[0], policy.horizon,
                                     policy.model.action_dim), jnp.float32)
     normalized = policy.state_normalizer.normalize(jnp.asarray(state, jnp.float32))
     x = _sampler(policy.model, policy.inference_steps)(
         policy.params, noise, jnp.asarray(points, jnp.float32), normalized)
-    return policy.action_normalizer.unnormalize(x)
+    actions = policy.action_normalizer.unnormalize(x)
+    if policy.action_frame == "relative":
+        actions = actions + relative_anchor(jnp.asarray(state, jnp.float32)[:, -1:, :])
+    return actions

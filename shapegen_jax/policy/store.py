@@ -30,7 +30,7 @@ from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.utils.config_flags import from_dict, to_dict
 
 POLICY_FILE, PARAMS_FILE = "policy.json", "params.msgpack"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: action_frame
 
 
 def save_policy(folder: Path, policy: Policy, observation: ObservationConfig,
@@ -44,7 +44,7 @@ def save_policy(folder: Path, policy: Policy, observation: ObservationConfig,
               "observation": to_dict(observation), "state_dim": int(state_dim),
               "obs_horizon": policy.obs_horizon, "horizon": policy.horizon,
               "n_action_steps": policy.n_action_steps,
-              "inference_steps": policy.inference_steps,
+              "inference_steps": policy.inference_steps, "action_frame": policy.action_frame,
               "state_normalizer": policy.state_normalizer.to_json(),
               "action_normalizer": policy.action_normalizer.to_json(),
               "seed": int(seed), "sources": list(sources), **(extra or {})}
@@ -88,6 +88,7 @@ def load_policy(folder: Path, inference_steps: int | None = None,
         observation = from_dict(ObservationConfig, record["observation"])
         state_dim = int(record["state_dim"])
         To, Tp = int(record["obs_horizon"]), int(record["horizon"])
+        action_frame = str(record["action_frame"])
     except (ValueError, KeyError, TypeError) as error:
         raise DatasetError(f"{path}: unreadable policy record ({error})") from None
     if record.get("format_version") != FORMAT_VERSION:
@@ -114,5 +115,6 @@ def load_policy(folder: Path, inference_steps: int | None = None,
                     action_normalizer=LinearNormalizer.from_json(record["action_normalizer"], str(path)),
                     obs_horizon=To, horizon=Tp, n_action_steps=int(record["n_action_steps"]),
                     num_points=observation.num_points,
-                    inference_steps=int(inference_steps or record["inference_steps"]))
+                    inference_steps=int(inference_steps or record["inference_steps"]),
+                    action_frame=action_frame)
     return policy, observation

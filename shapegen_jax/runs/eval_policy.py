@@ -16,24 +16,19 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-import time
 
 import jax
-import numpy as np
 
 from shapegen_jax.errors import ConfigError, MissingInputError
-from shapegen_jax.evaluation.closed_loop import PolicyController, rollout_cases
+from shapegen_jax.evaluation.closed_loop import evaluate_policy, rollout_cases, rollout_figure
 from shapegen_jax.evaluation.heldout import held_out_shapes
-from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.policy.store import POLICY_FILE, load_policy, policy_record
 from shapegen_jax.runs import inputs
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes import procedural
 from shapegen_jax.utils.config_flags import save_json
-from shapegen_jax.visualization.figures import point_sets_figure
 from shapegen_jax.world import expert as E
 from shapegen_jax.world.recording import DEFAULT_SEEDS
-from shapegen_jax.world.rollout import run_rollouts
 
 POLICY_TEST_FIRST_SEED = 13000
 
@@ -93,41 +88,19 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
     figure_clouds = None
     for folder in folders:
         policy, observation = load_policy(folder, config.inference_steps or None)
-        generation = GenerationConfig(
-            num_points=int(policy_record(folder).get("stored_points", 8192)))
-        controller = PolicyController(policy, observation, generation, views,
-                                      jax.random.PRNGKey(config.seed))
-        began = time.perf_counter()
-        results = run_rollouts(cases, controller, policy.obs_horizon, policy.n_action_steps)
-        seconds = time.perf_counter() - began
-        success = np.array([r.success for r in results]).reshape(len(shapes), len(demos))
-        reasons = [r.verdict.reason for r in results]
-        entry = {"success": int(success.sum()), "total": int(success.size),
-                 "per_instance": success.sum(1).tolist(), "per_layout": success.sum(0).tolist(),
-                 "reasons": {k: reasons.count(k) for k in sorted(set(reasons), key=str)},
-                 "rollouts": [{"shape": s.seed, "layout": d.name, "success": bool(r.success),
-                               "reason": r.verdict.reason, "steps": len(r.actions)}
-                              for (s, d), r in zip(((s, d) for s in shapes for d in demos),
-                                                   results)],
-                 "seconds": seconds, "rollouts_per_second": len(results) / seconds,
-                 # The first call compiles.
-                 "inference_ms_per_chunk": 1000 * float(np.median(
-                     controller.inference_seconds[1:] or controller.inference_seconds))}
+        entry, clouds = evaluate_policy(
+            policy, observation, int(policy_record(folder).get("stored_points", 8192)), cases,
+            views, [s.seed for s in shapes], [d.name for d in demos],
+            jax.random.PRNGKey(config.seed))
         metrics["policies"][folder.name] = entry
         if progress:
             print(f"{folder}: {entry['success']}/{entry['total']}; per test object "
                   f"{entry['per_instance']} (of {len(demos)}), per layout {entry['per_layout']}; "
                   f"failures {entry['reasons']}")
-        figure_clouds = figure_clouds or controller.first_clouds
+        figure_clouds = figure_clouds or clouds
     out = config.results_dir(workspace)
     if figure_clouds:
-        picks = np.unique(np.linspace(0, len(figure_clouds) - 1, 4).round().astype(int))
-        clouds = [figure_clouds[i] for i in picks]
-        # Coloured by height above the table: the gripper and the lifted mug stand out.
-        colors = [np.stack([h, 0.3 + 0.0 * h, 1.0 - h], -1) for h in
-                  (np.clip(c[:, 2] / max(float(c[:, 2].max()), 1e-6), 0, 1) for c in clouds)]
-        point_sets_figure(clouds, colors, [f"rollout 0, observation {i}" for i in picks],
-                          out / "rollout.png", size=6.0)
+        rollout_figure(figure_clouds, out / "rollout.png")
     save_json(metrics, out / "metrics.json")
     save_config(config, workspace, out)
     return metrics

@@ -5,8 +5,8 @@
 
 All seeds train at once as one vmapped population (training/fit_policy.py), each with
 its own init and batches. The last episode of the data is held out (when there are at
-least two) and each policy's action MSE on it, in normalised units over the executed
-steps of every window, is reported. Each seed's policy goes to <out>/seed_<s>
+least two) and each policy's mean EE position error on it, over the executed steps of
+every window, is reported. Each seed's policy goes to <out>/seed_<s>
 (policy/store.py). Without --data, the workspace's generated zarr of --task is used,
 generated first (runs/generate.py) when missing.
 """
@@ -24,11 +24,11 @@ from shapegen_jax.errors import ConfigError
 from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, read_zarr,
                                          window_indices)
 from shapegen_jax.policy.inference import Policy, predict_chunks
-from shapegen_jax.policy.normalizer import LinearNormalizer
+from shapegen_jax.policy.population import Member, train_population
 from shapegen_jax.policy.store import save_policy
 from shapegen_jax.runs import generate
 from shapegen_jax.runs.workspace import Workspace, quick_config, save_config
-from shapegen_jax.training.fit_policy import PolicyData, PolicyFitConfig, fit_policies
+from shapegen_jax.training.fit_policy import PolicyFitConfig
 from shapegen_jax.utils.config_flags import save_json
 
 
@@ -41,7 +41,7 @@ class TrainPolicyConfig:
     out: str = ""  # policy folder (one seed_<s> per seed); "": <workdir>/policies/<task>.
     out_dir: str = ""  # metrics, config; "": <workdir>/results/train_policy_<out name>.
     seeds: tuple[int, ...] = (0,)  # one policy per seed, trained as one population.
-    holdout: bool = True  # hold out the last episode for the action-MSE report (needs >= 2).
+    holdout: bool = True  # hold out the last episode for the position-error report (needs >= 2).
     observation: ObservationConfig = ObservationConfig()  # what the policy sees.
     fit: PolicyFitConfig = PolicyFitConfig()  # training.
     inference_steps: int = 2  # Euler steps per chunk at evaluation (10: ManiFlow's configs).
@@ -76,16 +76,16 @@ def default_data(config: TrainPolicyConfig, workspace: Workspace) -> list[Path]:
     return [path]
 
 
-def heldout_mse(policy: Policy, points, state, actions, windows, key) -> float:
-    """Mean squared action error (normalised units) of the executed steps To-1 ..
-    To-2+n_action_steps of every window in `windows` [W, Tp]."""
+def heldout_position_error(policy: Policy, episodes, windows, key) -> float:
+    """Mean distance (m) between predicted and recorded EE positions over the executed
+    steps To-1 .. To-2+n_action_steps of every window in `windows` [W, Tp]."""
     To = policy.obs_horizon
     obs = windows[:, :To]
-    predicted = predict_chunks(policy, points[obs], state[obs], key)
+    predicted = np.asarray(predict_chunks(policy, episodes.points[obs], episodes.state[obs],
+                                          key))
     executed = slice(To - 1, To - 1 + policy.n_action_steps)
-    target = policy.action_normalizer.normalize(actions[windows][:, executed])
-    return float(np.mean((policy.action_normalizer.normalize(np.asarray(predicted))[:, executed]
-                          - target) ** 2))
+    recorded = episodes.action[windows][:, executed, :3]
+    return float(np.linalg.norm(predicted[:, executed, :3] - recorded, axis=-1).mean())
 
 
 def run(config: TrainPolicyConfig, workspace: Workspace = Workspace(),
@@ -101,22 +101,16 @@ def run(config: TrainPolicyConfig, workspace: Workspace = Workspace(),
     fit = config.fit
     ends = episodes.episode_ends
     split = len(ends) - 1 if config.holdout and len(ends) >= 2 else len(ends)
-    train_frames = int(ends[split - 1])
-    state_norm = LinearNormalizer.fit(episodes.state[:train_frames])
-    action_norm = LinearNormalizer.fit(episodes.action[:train_frames])
-    windows = window_indices(ends[:split], fit.horizon, fit.pad_before, fit.pad_after)
-    data = PolicyData(points=episodes.points[:train_frames],
-                      state=state_norm.normalize(episodes.state[:train_frames]),
-                      action=action_norm.normalize(episodes.action[:train_frames]),
-                      windows=windows)
+    members = [Member(episodes, seed, split) for seed in config.seeds]
     out = config.policy_dir(workspace)
     start = time.perf_counter()
-    result = fit_policies([data] * len(config.seeds), fit, config.seeds,
-                          checkpoint_dir=out.with_name(out.name + ".ckpt") if fit.checkpoint_every
-                          else None, progress=progress,
-                          names=[f"seed {s}" for s in config.seeds])
+    policies, result = train_population(
+        members, fit, config.observation, config.inference_steps,
+        checkpoint_dir=out.with_name(out.name + ".ckpt") if fit.checkpoint_every else None,
+        progress=progress, names=[f"seed {s}" for s in config.seeds])
     seconds = time.perf_counter() - start
-
+    train_frames = members[0].train_frames
+    windows = window_indices(ends[:split], fit.horizon, fit.pad_before, fit.pad_after)
     heldout = None
     if split < len(ends):
         heldout = window_indices(ends[split:] - train_frames, fit.horizon, fit.pad_before,
@@ -129,19 +123,12 @@ def run(config: TrainPolicyConfig, workspace: Workspace = Workspace(),
                "num_params": int(sum(np.prod(leaf.shape[1:]) for leaf in
                                      jax.tree_util.tree_leaves(result.params["ema"]))),
                "policies": {}}
-    for p, seed in enumerate(config.seeds):
-        ema = jax.tree_util.tree_map(lambda leaf: leaf[p], result.params["ema"])
-        policy = Policy(model=fit.model, params=ema, state_normalizer=state_norm,
-                        action_normalizer=action_norm, obs_horizon=fit.obs_horizon,
-                        horizon=fit.horizon, n_action_steps=fit.n_action_steps,
-                        num_points=config.observation.num_points,
-                        inference_steps=config.inference_steps)
+    for p, (seed, policy) in enumerate(zip(config.seeds, policies)):
         entry = {"flow_loss": float(result.terms[p, -1, 0]),
                  "consistency_loss": float(result.terms[p, -1, 1])}
         if heldout is not None:
-            entry["heldout_action_mse"] = heldout_mse(
-                policy, episodes.points, episodes.state, episodes.action, heldout,
-                jax.random.PRNGKey(seed))
+            entry["heldout_position_error_mm"] = 1e3 * heldout_position_error(
+                policy, episodes, heldout, jax.random.PRNGKey(seed))
         folder = save_policy(out / f"seed_{seed}", policy, config.observation,
                              episodes.state.shape[1], seed, [str(p) for p in paths],
                              {"fit": dataclasses.asdict(fit), "stored_points": stored_points})

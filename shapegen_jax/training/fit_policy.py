@@ -40,6 +40,7 @@ from shapegen_jax.training.loop import OnChunk, Objective, Schedule, TrainResult
 from shapegen_jax.utils.config_flags import to_dict
 
 CONSISTENCY_TIMES = 10  # t in {0, 0.1, ..., 0.9}
+ACTION_FRAMES = ("absolute", "relative")  # the targets' frame (policy/dataset.action_chunks)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +62,7 @@ class PolicyFitConfig:
     obs_horizon: int = 2  # To: observation frames per prediction.
     horizon: int = 16  # Tp: action frames predicted per chunk.
     n_action_steps: int = 8  # actions executed per chunk (sets the sampler's pad_after).
+    action_frame: str = "relative"  # targets: absolute rows | relative to the current state (policy/dataset.py).
     model: PolicyModelConfig = PolicyModelConfig()  # the network.
 
     def __post_init__(self):
@@ -70,6 +72,9 @@ class PolicyFitConfig:
         if self.obs_horizon + self.n_action_steps - 1 > self.horizon:
             raise ConfigError(f"horizon: {self.horizon} frames hold fewer than obs_horizon - 1 "
                               f"+ n_action_steps = {self.obs_horizon - 1 + self.n_action_steps}")
+        if self.action_frame not in ACTION_FRAMES:
+            raise ConfigError(f"action_frame: unknown '{self.action_frame}'; known: "
+                              + ", ".join(ACTION_FRAMES))
         if self.batch_size < 2:
             raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
 
@@ -149,7 +154,7 @@ def policy_objective(config: PolicyFitConfig, num_points: int, state_dim: int) -
             / CONSISTENCY_TIMES
         dt = jnp.concatenate([jnp.zeros(F), jax.random.uniform(k_dt, (B - F,))])
         return {"points": data["points"][obs], "state": data["state"][obs],
-                "actions": data["action"][frames],
+                "actions": data["chunks"][pick],
                 "noise": jax.random.normal(k_noise, (B, Tp, A)),
                 "t": jnp.concatenate([flow_t, consistency_t]).astype(jnp.float32),
                 "dt": dt.astype(jnp.float32)}
@@ -185,14 +190,15 @@ class PolicyData:
     Attributes:
       points: [T, N, 3] float32 observation clouds.
       state: [T, S] float32, normalised.
-      action: [T, A] float32, normalised.
       windows: [W, Tp] int32 frame indices (dataset.window_indices).
+      chunks: [W, Tp, A] float32 each window's action targets (dataset.action_chunks),
+        normalised.
     """
 
     points: np.ndarray
     state: np.ndarray
-    action: np.ndarray
     windows: np.ndarray
+    chunks: np.ndarray
 
 
 def stack_population(data: Sequence[PolicyData]) -> dict[str, np.ndarray]:
@@ -207,8 +213,8 @@ def stack_population(data: Sequence[PolicyData]) -> dict[str, np.ndarray]:
 
     return {"points": np.stack([pad(d.points, frames) for d in data]),
             "state": np.stack([pad(d.state, frames) for d in data]),
-            "action": np.stack([pad(d.action, frames) for d in data]),
             "windows": np.stack([pad(d.windows, windows) for d in data]),
+            "chunks": np.stack([pad(d.chunks, windows) for d in data]),
             "num_windows": np.array([len(d.windows) for d in data], np.int32)}
 
 
@@ -220,7 +226,7 @@ def fit_policies(data: Sequence[PolicyData], config: PolicyFitConfig, seeds: Seq
     TrainResult: params {"online", "ema"} stacked [P, ...], losses [P, steps]."""
     if len(data) != len(seeds):
         raise ConfigError(f"fit_policies: {len(data)} datasets but {len(seeds)} seeds")
-    shapes = {(d.points.shape[1], d.state.shape[1], d.action.shape[1]) for d in data}
+    shapes = {(d.points.shape[1], d.state.shape[1], d.chunks.shape[2]) for d in data}
     if len(shapes) != 1:
         raise ConfigError(f"fit_policies: the datasets differ in point count or widths: {shapes}")
     num_points, state_dim, action_dim = shapes.pop()
@@ -231,7 +237,7 @@ def fit_policies(data: Sequence[PolicyData], config: PolicyFitConfig, seeds: Seq
     stacked = stack_population(data)
     keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
     run_id = checkpoint.fingerprint("policy", to_dict(config), np.asarray(seeds),
-                                    stacked["num_windows"], stacked["state"], stacked["action"],
+                                    stacked["num_windows"], stacked["state"], stacked["chunks"],
                                     stacked["windows"], stacked["points"].shape)
     return train(objective, keys, stacked, Schedule.of(config), run_id,
                  checkpoint_dir=checkpoint_dir, progress=progress, desc="policy",

@@ -1,0 +1,84 @@
+"""Policies trained together: each member's data prepared (normalisers, windows, action
+chunks), the population fitted in one vmapped run (training/fit_policy.py), and each
+member returned as a Policy ready to act.
+
+    members = [Member(source_episodes, seed=0), Member(shapegen_episodes, seed=0)]
+    policies, result = train_population(members, PolicyFitConfig(), observation)
+
+A member's normalisers are fitted on its own training episodes (DP3's LinearNormalizer:
+the state rows, and the action chunks in the fit's action frame), so two members on
+different data are two independent policies that merely share compiled steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import numpy as np
+
+from shapegen_jax.errors import ConfigError
+from shapegen_jax.policy.dataset import (Episodes, ObservationConfig, action_chunks,
+                                         window_indices)
+from shapegen_jax.policy.inference import Policy
+from shapegen_jax.policy.normalizer import LinearNormalizer
+from shapegen_jax.training.fit_policy import PolicyData, PolicyFitConfig, fit_policies
+from shapegen_jax.training.loop import OnChunk, TrainResult
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Member:
+    """One policy of a population: its episodes (the first num_episodes train it; None:
+    all) and its seed."""
+
+    episodes: Episodes
+    seed: int
+    num_episodes: int | None = None
+
+    @property
+    def train_frames(self) -> int:
+        ends = self.episodes.episode_ends
+        return int(ends[(self.num_episodes or len(ends)) - 1])
+
+
+def prepared(member: Member, fit: PolicyFitConfig
+             ) -> tuple[PolicyData, LinearNormalizer, LinearNormalizer]:
+    """(the member's normalised PolicyData, its state normaliser, its action normaliser)."""
+    episodes, frames = member.episodes, member.train_frames
+    ends = episodes.episode_ends[:member.num_episodes or len(episodes.episode_ends)]
+    if member.num_episodes is not None and not 1 <= member.num_episodes <= len(
+            episodes.episode_ends):
+        raise ConfigError(f"num_episodes: {member.num_episodes} of "
+                          f"{len(episodes.episode_ends)} episodes")
+    state, action = episodes.state[:frames], episodes.action[:frames]
+    windows = window_indices(ends, fit.horizon, fit.pad_before, fit.pad_after)
+    chunks = action_chunks(action, state, windows, fit.obs_horizon, fit.action_frame)
+    state_norm, action_norm = LinearNormalizer.fit(state), LinearNormalizer.fit(chunks)
+    data = PolicyData(points=episodes.points[:frames], state=state_norm.normalize(state),
+                      windows=windows, chunks=action_norm.normalize(chunks))
+    return data, state_norm, action_norm
+
+
+def train_population(members: Sequence[Member], fit: PolicyFitConfig,
+                     observation: ObservationConfig, inference_steps: int = 2,
+                     checkpoint_dir: Path | str | None = None, progress: bool = True,
+                     names: list[str] | None = None, on_chunk: OnChunk | None = None
+                     ) -> tuple[list[Policy], TrainResult]:
+    """Trains every member at once; returns (their EMA policies, the loop's result)."""
+    prepared_members = [prepared(m, fit) for m in members]
+    result = fit_policies([p[0] for p in prepared_members], fit, [m.seed for m in members],
+                          checkpoint_dir=checkpoint_dir, progress=progress, names=names,
+                          on_chunk=on_chunk)
+    policies = []
+    for index, (_, state_norm, action_norm) in enumerate(prepared_members):
+        ema = jax.tree_util.tree_map(lambda leaf: np.asarray(leaf[index]),
+                                     result.params["ema"])
+        policies.append(Policy(model=fit.model, params=ema, state_normalizer=state_norm,
+                               action_normalizer=action_norm, obs_horizon=fit.obs_horizon,
+                               horizon=fit.horizon, n_action_steps=fit.n_action_steps,
+                               num_points=observation.num_points,
+                               inference_steps=inference_steps,
+                               action_frame=fit.action_frame))
+    return policies, result

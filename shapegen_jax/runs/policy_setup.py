@@ -1,0 +1,180 @@
+"""What the policy tables share: the CPU training budget, their data (the source demos
+as a zarr, and ShapeGen's episodes generated from each), and the stages that turn a
+task's data into trained, saved policies and closed-loop verdicts, each resumable.
+
+    data = task_data(config, workspace, "hang_mug")      # zarrs, made if missing
+    folders = trained_policies(config, workspace, "hang_mug", {"source": [...], ...})
+    entry = cached_evaluation(folder, cases, views, shapes, layouts, cache_file, key)
+
+Data. Every source demo <task>_<i> yields 15 generated episodes onto the category's
+default library (5 shapes x 3 scales; runs/generate.py, the README's main command,
+with the zarr at `stored_points` points per frame), into generated/policy_<task>_<i>;
+the source demos alone go through the same observation processing into
+generated/policy_<task>_source (generation/source.py). "source" trains on the latter,
+"shapegen" on it plus every generated zarr.
+
+Resuming. A policy folder is reused when its policy.json records this fit config and
+these zarrs; otherwise the task's population is trained again (from its orbax
+checkpoint if one of the same run exists). A rollout cell's entry is cached beside
+the results, keyed by the policy's record and the cell, so an interrupted table
+resumes at the first cell not yet judged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+import time
+from typing import Sequence
+
+import jax
+
+from shapegen_jax.demo import load_demo
+from shapegen_jax.errors import DatasetError
+from shapegen_jax.evaluation.closed_loop import evaluate_policy
+from shapegen_jax.generation.config import GenerationConfig
+from shapegen_jax.generation.source import write_source_zarr
+from shapegen_jax.models.policy import PolicyModelConfig
+from shapegen_jax.policy.dataset import ObservationConfig, load_episodes, read_zarr
+from shapegen_jax.policy.population import Member, train_population
+from shapegen_jax.policy.store import load_policy, policy_record, save_policy
+from shapegen_jax.runs import generate, inputs
+from shapegen_jax.runs.workspace import Workspace
+from shapegen_jax.training.fit_policy import PolicyFitConfig
+from shapegen_jax.utils.cache import content_key
+from shapegen_jax.utils.config_flags import save_json, to_dict
+
+POLICIES = ("source", "shapegen")
+
+# The CPU budget (README, "Policies"): DP3's global max-pool encoder and a 2 x 64 DiTX
+# with 128 points train at about 55 ms per step per policy on 2 cores, so 16 policies
+# (4 tasks x 2 data x 2 seeds) of 2400 steps take about 35 minutes; the rate is 1e-3
+# (ManiFlow's 1e-4 needs its many more steps). The paper's size is PAPER_SIZE.
+TABLE_FIT = PolicyFitConfig(
+    steps=2400, steps_per_call=100, checkpoint_every=600, batch_size=64, learning_rate=1e-3,
+    warmup_steps=200,
+    model=PolicyModelConfig(width=64, depth=2, heads=4, state_width=32, encoder="maxpool"))
+
+# --quick of every policy table (the `policy.` fields of its config): one demo, one
+# seed, tiny policies.
+QUICK_POLICY = {"policy.num_demos": 1, "policy.seeds": (0,), "policy.stored_points": 256,
+                "policy.generation_scales": (1.0,), "policy.fit.steps": 40,
+                "policy.fit.steps_per_call": 20, "policy.fit.checkpoint_every": 0,
+                "policy.fit.batch_size": 8, "policy.fit.warmup_steps": 5,
+                "policy.fit.model.width": 32, "policy.fit.model.depth": 1,
+                "policy.fit.model.heads": 2, "policy.fit.model.state_width": 16,
+                "policy.observation.num_points": 32}
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyDataConfig:
+    """The data and training of a policy table."""
+
+    num_demos: int = 5  # source demos <task>_0 .. (recorded if missing): the layouts.
+    stored_points: int = 1024  # points per frame of the table's zarrs (generate.py's --num_points).
+    generation_scales: tuple[float, ...] = (0.8, 1.0, 1.2)  # bbox scales of the generated shapes.
+    seeds: tuple[int, ...] = (0, 1)  # policies per data set, trained as one population.
+    observation: ObservationConfig = ObservationConfig()  # what the policies see.
+    fit: PolicyFitConfig = TABLE_FIT  # their training.
+    inference_steps: int = 2  # Euler steps per chunk.
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskData:
+    """A task's source demos and the zarrs each policy trains on."""
+
+    task: str
+    demos: list[Path]
+    zarrs: dict[str, list[Path]]
+
+
+def _has_zarr(path: Path, points: int) -> bool:
+    if not (path / ".zgroup").is_file():
+        return False
+    return int(read_zarr(path)[0].shape[1]) == points
+
+
+def task_data(config: PolicyDataConfig, workspace: Workspace, task: str,
+              progress: bool = True) -> TaskData:
+    """The task's demos and zarrs (module docstring), each made if missing."""
+    demos = inputs.source_demos(workspace, task, config.num_demos, progress=progress)
+    source = workspace.generated(f"policy_{task}_source")
+    if not _has_zarr(source, config.stored_points):
+        write_source_zarr([load_demo(d) for d in demos], source,
+                          GenerationConfig(num_points=config.stored_points))
+    generated = []
+    for index, demo in enumerate(demos):
+        path = workspace.generated(f"policy_{task}_{index}")
+        if not _has_zarr(path, config.stored_points):
+            generate.run(generate.GenerateConfig(
+                demo=str(demo), num_points=config.stored_points,
+                scales=config.generation_scales, out=str(path), figure=False,
+                out_dir=str(workspace.results(f"generate_policy_{task}_{index}"))),
+                workspace, progress=progress)
+        generated.append(path)
+    return TaskData(task, demos, {"source": [source], "shapegen": [source] + generated})
+
+
+def policy_folder(workspace: Workspace, table: str, task: str, policy: str, seed: int) -> Path:
+    return Path(workspace.root, "policies", *(("quick",) if workspace.quick else ()), table,
+                task, policy, f"seed_{seed}")
+
+
+def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path]) -> bool:
+    try:
+        record = policy_record(folder)
+    except DatasetError:  # missing or unreadable: trained again
+        return False
+    return (record.get("fit") == json.loads(json.dumps(to_dict(config.fit)))
+            and record.get("sources") == [str(p) for p in sources]
+            and record.get("observation") == to_dict(config.observation)
+            and record.get("inference_steps") == config.inference_steps)
+
+
+def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
+                     data: TaskData, policies: Sequence[str] = POLICIES,
+                     progress: bool = True) -> tuple[dict[tuple[str, int], Path], float]:
+    """Every (policy, seed) of `policies` for data.task, trained as one population
+    unless all are current (module docstring). Returns ({(policy, seed): folder},
+    seconds of training, 0 when reused)."""
+    folders = {(name, seed): policy_folder(workspace, table, data.task, name, seed)
+               for name in policies for seed in config.seeds}
+    if all(_current(folders[(name, seed)], config, data.zarrs[name])
+           for name, seed in folders):
+        return folders, 0.0
+    episodes = {name: load_episodes(data.zarrs[name], config.observation,
+                                    cache_dir=workspace.cache()) for name in policies}
+    keys = list(folders)
+    checkpoint_dir = folders[keys[0]].parent.parent.with_suffix(".ckpt") \
+        if config.fit.checkpoint_every else None
+    began = time.perf_counter()
+    trained, _ = train_population(
+        [Member(episodes[name], seed) for name, seed in keys], config.fit, config.observation,
+        config.inference_steps, checkpoint_dir=checkpoint_dir, progress=progress,
+        names=[f"{data.task} {name} {seed}" for name, seed in keys])
+    seconds = time.perf_counter() - began
+    for (name, seed), policy in zip(keys, trained):
+        save_policy(folders[(name, seed)], policy, config.observation,
+                    episodes[name].state.shape[1], seed, [str(p) for p in data.zarrs[name]],
+                    {"fit": to_dict(config.fit), "stored_points": config.stored_points})
+    return folders, seconds
+
+
+def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_names:
+                      Sequence, cache_file: Path, seed: int = 0) -> dict:
+    """evaluate_policy's entry for the policy in `folder` on a cell, from cache_file
+    when it was judged for this policy record and cell."""
+    key = content_key(json.dumps(policy_record(folder), sort_keys=True),
+                      [str(s) for s in shape_names], [str(d) for d in layout_names],
+                      [c.max_steps for c in cases], seed)
+    if cache_file.is_file():
+        cached = json.loads(cache_file.read_text())
+        if cached.get("key") == key:
+            return cached["entry"]
+    policy, observation = load_policy(folder)
+    entry, _ = evaluate_policy(policy, observation,
+                               int(policy_record(folder)["stored_points"]), cases, views,
+                               shape_names, layout_names, jax.random.PRNGKey(seed))
+    save_json({"key": key, "entry": entry}, cache_file)
+    return entry
