@@ -48,9 +48,10 @@ from shapegen_jax.utils.config_flags import save_json, to_dict
 POLICIES = ("source", "shapegen")
 
 # The CPU budget (README, "Policies"): DP3's global max-pool encoder and a 2 x 64 DiTX
-# with 128 points train at about 55 ms per step per policy on 2 cores, so 16 policies
-# (4 tasks x 2 data x 2 seeds) of 2400 steps take about 35 minutes; the rate is 1e-3
-# (ManiFlow's 1e-4 needs its many more steps). The paper's size is PAPER_SIZE.
+# with 128 points train at about 55 ms per step per policy on 2 cores (a population of
+# 4), so 16 policies (4 tasks x 2 data x 2 seeds) of 2400 steps take about 35 minutes;
+# the rate is 1e-3 (ManiFlow's 1e-4 needs its many more steps). Relative action chunks
+# (the fit's default). The paper's size is models/policy.PAPER_SIZE.
 TABLE_FIT = PolicyFitConfig(
     steps=2400, steps_per_call=100, checkpoint_every=600, batch_size=64, learning_rate=1e-3,
     warmup_steps=200,
@@ -77,7 +78,7 @@ class PolicyDataConfig:
     seeds: tuple[int, ...] = (0, 1)  # policies per data set, trained as one population.
     observation: ObservationConfig = ObservationConfig()  # what the policies see.
     fit: PolicyFitConfig = TABLE_FIT  # their training.
-    inference_steps: int = 2  # Euler steps per chunk.
+    inference_steps: int = 10  # Euler steps per chunk (ManiFlow's configs; measured closer to the demos than 2 at this budget).
 
 
 @dataclasses.dataclass(frozen=True)
