@@ -5,8 +5,12 @@ from pathlib import Path
 import subprocess
 import sys
 
+from absl import flags
 import numpy as np
 import pytest
+
+from shapegen_jax.runs import eval_policy, table_main, table_sr_variance, train_policy
+from shapegen_jax.utils.config_flags import define_flags, from_flags
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_MESHES = ROOT / ".." / "shared" / "meshes"
@@ -86,3 +90,17 @@ def test_train_library_bad_inputs(tmp_path):
                                 cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert result.returncode != 0
         assert message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_flag_defaults_are_the_configs_defaults():
+    """Every run config built from its flags with nothing given equals its default
+    instance, nested fields included (a nested field's default instance, such as the
+    policy tables' CPU fit, is not its class's defaults)."""
+    for cls in (table_main.TableMainConfig, table_sr_variance.TableSRVarianceConfig,
+                train_policy.TrainPolicyConfig, eval_policy.EvalPolicyConfig):
+        values = flags.FlagValues()
+        define_flags(cls, flag_values=values)
+        values(["prog"])
+        assert from_flags(cls, values) == cls(), cls.__name__
+    assert table_main.TableMainConfig().policy.fit.steps != \
+        train_policy.TrainPolicyConfig().fit.steps   # the case this guards

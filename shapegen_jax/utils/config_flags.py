@@ -48,22 +48,24 @@ def _field_types(cls) -> dict[str, Any]:
 
 
 def define_flags(cls, prefix: str = "", flag_values: flags.FlagValues = flags.FLAGS,
-                 overrides: dict[str, Any] | None = None) -> None:
+                 overrides: dict[str, Any] | None = None, defaults=None) -> None:
     """Defines one absl flag per (nested) field of dataclass `cls`.
 
     overrides: field name -> default, replacing the dataclass default for this script.
+    defaults: the instance whose values are the flags' defaults (cls(): a nested
+      field's defaults are its parent's default instance of it, not its class's).
     """
     helps = field_help(cls)
     types = _field_types(cls)
     overrides = overrides or {}
-    defaults = cls()
+    defaults = cls() if defaults is None else defaults
     for f in dataclasses.fields(cls):
         name = prefix + f.name
         default = overrides.get(f.name, getattr(defaults, f.name))
         kind = types[f.name]
         help_text = helps.get(f.name, f.name)
         if dataclasses.is_dataclass(kind):
-            define_flags(kind, prefix=name + "_", flag_values=flag_values)
+            define_flags(kind, prefix=name + "_", flag_values=flag_values, defaults=default)
         elif kind is bool:
             flags.DEFINE_boolean(name, default, help_text, flag_values=flag_values)
         elif kind is int:
