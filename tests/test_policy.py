@@ -232,6 +232,10 @@ def test_saved_policy_round_trip_and_refusals(tmp_path):
     with pytest.raises(DatasetError, match="the policy was trained on"):
         load_policy(folder, expect=ObservationConfig(num_points=32))
     record = json.loads((folder / "policy.json").read_text())
+    older = {k: v for k, v in record.items() if k != "action_frame"} | {"format_version": 1}
+    (folder / "policy.json").write_text(json.dumps(older))
+    with pytest.raises(DatasetError, match="format_version 1, this code reads 2"):
+        load_policy(folder)
     record["model"]["width"] = 64
     (folder / "policy.json").write_text(json.dumps(record))
     with pytest.raises(DatasetError, match="params.msgpack: does not hold the weights|weight "

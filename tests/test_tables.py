@@ -151,8 +151,10 @@ def test_policy_tables_quick(workspace):
     assert main["seconds_train_per_policy"] > 0 and main["inference_ms_per_chunk"] > 0
     assert (workspace / "main" / "table.png").is_file()
     again = run_script(workspace, "table_main.py", "--quick", "--out_dir", "main")
-    assert json.loads((workspace / "main" / "metrics.json").read_text())[
-        "seconds_train_per_policy"] is None, again.stdout   # policies and cells reused
+    assert "policy:" not in again.stderr                     # policies reused, not trained
+    resumed = json.loads((workspace / "main" / "metrics.json").read_text())
+    assert resumed["seconds_train_per_policy"] == main["seconds_train_per_policy"]
+    assert resumed["tasks"] == main["tasks"]                 # the cells' verdicts reused
     out = run_script(workspace, "table_sr_variance.py", "--quick", "--out_dir", "variance")
     assert "policy:" not in out.stderr                       # no training progress bar
     rows = json.loads((workspace / "variance" / "metrics.json").read_text())["rows"]

@@ -83,6 +83,10 @@ def load_policy(folder: Path, inference_steps: int | None = None,
     folder = Path(folder)
     path = folder / POLICY_FILE
     record = policy_record(folder)
+    # The version first: an older record lacks fields, which is the clearer message.
+    if record.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path}: format_version {record.get('format_version')}, this "
+                           f"code reads {FORMAT_VERSION}; train the policy again")
     try:
         model = from_dict(PolicyModelConfig, record["model"])
         observation = from_dict(ObservationConfig, record["observation"])
@@ -91,9 +95,6 @@ def load_policy(folder: Path, inference_steps: int | None = None,
         action_frame = str(record["action_frame"])
     except (ValueError, KeyError, TypeError) as error:
         raise DatasetError(f"{path}: unreadable policy record ({error})") from None
-    if record.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{path}: format_version {record.get('format_version')}, this "
-                           f"code reads {FORMAT_VERSION}")
     if expect is not None and expect != observation:
         raise DatasetError(f"{path}: observation: the policy was trained on "
                            f"{dataclasses.asdict(observation)}, not {dataclasses.asdict(expect)}")

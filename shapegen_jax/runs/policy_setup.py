@@ -158,7 +158,10 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
     for (name, seed), policy in zip(keys, trained):
         save_policy(folders[(name, seed)], policy, config.observation,
                     episodes[name].state.shape[1], seed, [str(p) for p in data.zarrs[name]],
-                    {"fit": to_dict(config.fit), "stored_points": config.stored_points})
+                    {"fit": to_dict(config.fit), "stored_points": config.stored_points,
+                     # The population's training time, shared out: what a table reports
+                     # when it reuses the policy.
+                     "seconds_train": seconds / len(keys)})
     return folders, seconds
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from shapegen_jax.evaluation.closed_loop import rollout_cases
 from shapegen_jax.evaluation.heldout import held_out_shapes
 from shapegen_jax.evaluation.tables import check_tasks
+from shapegen_jax.policy.store import policy_record
 from shapegen_jax.runs.eval_policy import POLICY_TEST_FIRST_SEED
 from shapegen_jax.runs.policy_setup import (POLICIES, QUICK_POLICY, PolicyDataConfig,
                                             cached_evaluation, task_data, trained_policies)
@@ -79,7 +80,7 @@ def table_figure(tasks, cells: dict, path: Path) -> None:
         spread = [np.std(cells[t][policy]["per_seed"]) for t in tasks]
         ax.bar(x, means, 0.36, yerr=spread, capsize=3, label=f"{policy} (ours)")
         paper = [PAPER.get(t, {}).get(policy, np.nan) for t in tasks]
-        ax.plot(x, paper, "o", mfc="none", mec="k", label=f"{policy} (paper)" if i else "paper")
+        ax.plot(x, paper, "os"[i], mfc="none", mec="k", label=f"{policy} (paper)")
     per_cell = cells[tasks[0]][POLICIES[0]]["total"] // max(len(cells[tasks[0]][POLICIES[0]]
                                                                 ["per_seed"]), 1)
     ax.set_xticks(np.arange(len(tasks)), tasks, fontsize=8)
@@ -111,15 +112,13 @@ def run(config: TableMainConfig, workspace: Workspace = Workspace(),
     save_config(config, workspace, out)
     began = time.perf_counter()
     cells: dict = {}
-    train_seconds, trained_count = 0.0, 0
+    train_seconds: list = []
     rollout_seconds, rollouts, inference_ms = 0.0, 0, []
     for task in config.tasks:
         data = task_data(config.policy, workspace, task, progress)
-        folders, seconds = trained_policies(config.policy, workspace, "table_main", data,
-                                            POLICIES, progress)
-        if seconds:
-            train_seconds += seconds
-            trained_count += len(folders)
+        folders, _ = trained_policies(config.policy, workspace, "table_main", data, POLICIES,
+                                      progress)
+        train_seconds.extend(policy_record(f).get("seconds_train") for f in folders.values())
         shapes = test_shapes(task, config.num_test_shapes, config.test_first_seed)
         cases, views = rollout_cases(task, data.demos, shapes, 1.0, config.max_steps_factor)
         cells[task] = {}
@@ -147,8 +146,9 @@ def run(config: TableMainConfig, workspace: Workspace = Workspace(),
                 "test_shapes": [s.seed for s in shapes]}
     metrics = {"tasks": cells, "paper": {t: PAPER[t] for t in config.tasks if t in PAPER},
                "seconds_total": time.perf_counter() - began,
-               "seconds_train_per_policy": train_seconds / trained_count if trained_count
-               else None,
+               # From the policies' records, so a resumed run reports the training it used.
+               "seconds_train_per_policy": float(np.mean(train_seconds))
+               if train_seconds and None not in train_seconds else None,
                "rollouts_per_second": rollouts / rollout_seconds if rollout_seconds else None,
                "inference_ms_per_chunk": float(np.median(inference_ms)) if inference_ms
                else None}
