@@ -19,3 +19,5 @@ $py experiments/train_library.py --category kettle
 $py experiments/table_realism.py
 $py experiments/table_ablation.py
 $py experiments/table_runtime.py
+$py experiments/table_main.py
+$py experiments/table_sr_variance.py

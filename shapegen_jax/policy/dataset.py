@@ -34,8 +34,7 @@ absolute: it is a level (open, pre-grasp, closed), and offsets from a commanded 
 fed back as state would drift like a random walk. A chunk relative to where the gripper is
 spans centimetres instead of the workspace, so the normaliser's [-1, 1] resolves
 millimetres, and the network need not copy the state through itself to its output
-(UMI's relative trajectories make the same choice). Measured on hang_mug in
-runs/table_main.py's README section.
+(UMI's relative trajectories make the same choice). Measured: README, "Policies".
 """
 
 from __future__ import annotations

@@ -4,12 +4,13 @@
     python experiments/table_sr_variance.py
 
 hang_mug's source and +ShapeGen policies of seed `policy_seed` (the main table's: the
-same data, training and folders, so a finished table_main run is reused) on `num_instances` held-out mugs x the
-5 source layouts = 10 initial configurations, each run `repeats` times after a "full
-reset" with small variation: the mug's start pose moved by up to start_shift and turned
-by up to start_yaw_deg (closed_loop.jittered), and Gaussian depth noise of depth_noise
-on every frame. The paper finds outcomes highly repeatable per configuration (a column
-is 0/5 or 5/5); the figure shows how repeatable ours are. Writes metrics.json
+same data, training and folders, so a finished table_main run is reused) on
+`num_instances` held-out mugs x the 5 source layouts = 10 initial configurations, each
+run `repeats` times after a "full reset" with small variation: the mug's start pose
+moved by up to start_shift and turned by up to start_yaw_deg (closed_loop.jittered),
+and Gaussian depth noise of depth_noise on every frame. The paper finds outcomes highly
+repeatable per configuration (a column is 0/5 or 5/5); the figure shows how repeatable
+ours are. Writes metrics.json
 (rows.<policy>.per_position = [{success, total}] per configuration, with the
 configuration's shape and layout), config.json and table.png.
 """
