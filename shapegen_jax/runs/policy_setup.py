@@ -13,8 +13,9 @@ the source demos alone go through the same observation processing into
 generated/policy_<task>_source (generation/source.py). "source" trains on the latter,
 "shapegen" on it plus every generated zarr.
 
-Resuming. A policy folder is reused when its policy.json records this fit config and
-these zarrs; otherwise the task's population is trained again (from its orbax
+Resuming. A zarr is remade when its recorded settings differ. A policy folder is
+reused when its policy.json records this fit config, these zarrs and their content
+(data_key); otherwise the task's population is trained again (from its orbax
 checkpoint if one of the same run exists). A rollout cell's entry is cached beside
 the results, keyed by the policy's record and the cell, so an interrupted table
 resumes at the first cell not yet judged.
@@ -90,29 +91,42 @@ class TaskData:
     zarrs: dict[str, list[Path]]
 
 
-def _has_zarr(path: Path, points: int) -> bool:
+def _source_current(path: Path, points: int, num_demos: int) -> bool:
     if not (path / ".zgroup").is_file():
         return False
-    return int(read_zarr(path)[0].shape[1]) == points
+    clouds, _, _, ends = read_zarr(path)
+    return int(clouds.shape[1]) == points and len(ends) == num_demos
+
+
+def _generated_current(path: Path, request: generate.GenerateConfig) -> bool:
+    """Whether the zarr at `path` was written by generate.run with `request` (its
+    results' config.json records every field)."""
+    recorded = Path(request.out_dir) / "config.json"
+    if not (path / ".zgroup").is_file() or not recorded.is_file():
+        return False
+    fields = json.loads(recorded.read_text())
+    fields.pop("workspace", None)
+    return fields == json.loads(json.dumps(to_dict(request)))
 
 
 def task_data(config: PolicyDataConfig, workspace: Workspace, task: str,
               progress: bool = True) -> TaskData:
-    """The task's demos and zarrs (module docstring), each made if missing."""
+    """The task's demos and zarrs (module docstring), each made when missing or made
+    with other settings."""
     demos = inputs.source_demos(workspace, task, config.num_demos, progress=progress)
     source = workspace.generated(f"policy_{task}_source")
-    if not _has_zarr(source, config.stored_points):
+    if not _source_current(source, config.stored_points, len(demos)):
         write_source_zarr([load_demo(d) for d in demos], source,
                           GenerationConfig(num_points=config.stored_points))
     generated = []
     for index, demo in enumerate(demos):
         path = workspace.generated(f"policy_{task}_{index}")
-        if not _has_zarr(path, config.stored_points):
-            generate.run(generate.GenerateConfig(
-                demo=str(demo), num_points=config.stored_points,
-                scales=config.generation_scales, out=str(path), figure=False,
-                out_dir=str(workspace.results(f"generate_policy_{task}_{index}"))),
-                workspace, progress=progress)
+        request = generate.GenerateConfig(
+            demo=str(demo), num_points=config.stored_points, scales=config.generation_scales,
+            out=str(path), figure=False,
+            out_dir=str(workspace.results(f"generate_policy_{task}_{index}")))
+        if not _generated_current(path, request):
+            generate.run(request, workspace, progress=progress)
         generated.append(path)
     return TaskData(task, demos, {"source": [source], "shapegen": [source] + generated})
 
@@ -122,13 +136,21 @@ def policy_folder(workspace: Workspace, table: str, task: str, policy: str, seed
                 task, policy, f"seed_{seed}")
 
 
-def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path]) -> bool:
+def data_key(zarrs: Sequence[Path]) -> str:
+    """What identifies a policy's training data: every zarr's states, actions and
+    episode ends (a zarr regenerated at the same path gets a new key)."""
+    return content_key(*[read_zarr(p)[1:] for p in zarrs])
+
+
+def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
+             key: str) -> bool:
     try:
         record = policy_record(folder)
     except DatasetError:  # missing or unreadable: trained again
         return False
     return (record.get("fit") == json.loads(json.dumps(to_dict(config.fit)))
             and record.get("sources") == [str(p) for p in sources]
+            and record.get("data_key") == key
             and record.get("observation") == to_dict(config.observation)
             and record.get("inference_steps") == config.inference_steps)
 
@@ -141,7 +163,8 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
     seconds of training, 0 when reused)."""
     folders = {(name, seed): policy_folder(workspace, table, data.task, name, seed)
                for name in policies for seed in config.seeds}
-    if all(_current(folders[(name, seed)], config, data.zarrs[name])
+    keys_of = {name: data_key(data.zarrs[name]) for name in policies}
+    if all(_current(folders[(name, seed)], config, data.zarrs[name], keys_of[name])
            for name, seed in folders):
         return folders, 0.0
     episodes = {name: load_episodes(data.zarrs[name], config.observation,
@@ -159,6 +182,7 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
         save_policy(folders[(name, seed)], policy, config.observation,
                     episodes[name].state.shape[1], seed, [str(p) for p in data.zarrs[name]],
                     {"fit": to_dict(config.fit), "stored_points": config.stored_points,
+                     "data_key": keys_of[name],
                      # The population's training time, shared out: what a table reports
                      # when it reuses the policy.
                      "seconds_train": seconds / len(keys)})
