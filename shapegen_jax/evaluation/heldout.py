@@ -30,6 +30,7 @@ from shapegen_jax.shapes.sources import matching_seeds
 from shapegen_jax.utils.cache import ContentCache, content_key
 from shapegen_jax.world import expert as E
 from shapegen_jax.world import scene as W
+from shapegen_jax.world.recording import DEFAULT_SEEDS
 
 TEST_FIRST_SEED = 12000
 WHERE = {"kettle": "handle_style=side"}
@@ -71,6 +72,17 @@ def held_out_shapes(tasks: Sequence[str], source: ProceduralShape, count: int,
             return out
     raise ConfigError(f"only {len(out)} of {count} {category} test shapes from seed "
                       f"{first_seed} can do {list(tasks)} at scales {list(scales)}")
+
+
+def task_test_shapes(task: str, count: int, scales: Sequence[float] = (1.0,),
+                     first_seed: int = TEST_FIRST_SEED) -> list[ProceduralShape]:
+    """held_out_shapes for a task's policy tests: shapes that every task of its category
+    can do (so one test set serves the category), the source being the category's
+    default demo shape."""
+    category = E.TASK_CATEGORY[task]
+    source = procedural.make_shape(category, DEFAULT_SEEDS[category])
+    return held_out_shapes([t for t in E.TASKS if E.TASK_CATEGORY[t] == category], source,
+                           count, scales, first_seed)
 
 
 def evaluation_library(base_dir: str | Path, shapes: Sequence[ProceduralShape],

@@ -21,14 +21,12 @@ import jax
 
 from shapegen_jax.errors import ConfigError, MissingInputError
 from shapegen_jax.evaluation.closed_loop import evaluate_policy, rollout_cases, rollout_figure
-from shapegen_jax.evaluation.heldout import held_out_shapes
+from shapegen_jax.evaluation.heldout import task_test_shapes
 from shapegen_jax.policy.store import POLICY_FILE, load_policy, policy_record
 from shapegen_jax.runs import inputs
 from shapegen_jax.runs.workspace import Workspace, save_config
-from shapegen_jax.shapes import procedural
 from shapegen_jax.utils.config_flags import save_json
 from shapegen_jax.world import expert as E
-from shapegen_jax.world.recording import DEFAULT_SEEDS
 
 POLICY_TEST_FIRST_SEED = 13000
 
@@ -76,10 +74,8 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
     if config.task not in E.TASKS:
         raise ConfigError(f"task: unknown '{config.task}'; known: " + ", ".join(E.TASKS))
     folders = policy_folders(config.policy_dir(workspace))
-    category = E.TASK_CATEGORY[config.task]
-    source = procedural.make_shape(category, DEFAULT_SEEDS[category])
-    shapes = held_out_shapes([t for t in E.TASKS if E.TASK_CATEGORY[t] == category], source,
-                             config.num_test_shapes, (config.scale,), config.test_first_seed)
+    shapes = task_test_shapes(config.task, config.num_test_shapes, (config.scale,),
+                              config.test_first_seed)
     demos = inputs.source_demos(workspace, config.task, config.num_demos, progress=progress)
     cases, views = rollout_cases(config.task, demos, shapes, config.scale,
                                  config.max_steps_factor)

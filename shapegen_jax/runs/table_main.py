@@ -22,18 +22,16 @@ import time
 import numpy as np
 
 from shapegen_jax.evaluation.closed_loop import rollout_cases
-from shapegen_jax.evaluation.heldout import held_out_shapes
+from shapegen_jax.evaluation.heldout import task_test_shapes
 from shapegen_jax.evaluation.tables import check_tasks
 from shapegen_jax.policy.store import policy_record
 from shapegen_jax.runs.eval_policy import POLICY_TEST_FIRST_SEED
 from shapegen_jax.runs.policy_setup import (POLICIES, QUICK_POLICY, PolicyDataConfig,
                                             cached_evaluation, task_data, trained_policies)
 from shapegen_jax.runs.workspace import Workspace, save_config
-from shapegen_jax.shapes import procedural
 from shapegen_jax.utils.config_flags import save_json
 from shapegen_jax.visualization.figures import plt, save_figure
 from shapegen_jax.world import expert as E
-from shapegen_jax.world.recording import DEFAULT_SEEDS
 
 # The paper's Table "Results of ShapeGen for shape generalizability" (ManiFlow, x/20).
 PAPER = {"hang_mug": {"source": 1, "shapegen": 9},
@@ -59,15 +57,6 @@ class TableMainConfig:
 
 QUICK = {"tasks": ("hang_mug",), "num_test_shapes": 1, "max_steps_factor": 0.3,
          **QUICK_POLICY}
-
-
-def test_shapes(task: str, count: int, first_seed: int) -> list:
-    """The task's held-out test instances (evaluation/heldout.py's feasibility filter
-    for every task of the category)."""
-    category = E.TASK_CATEGORY[task]
-    source = procedural.make_shape(category, DEFAULT_SEEDS[category])
-    return held_out_shapes([t for t in E.TASKS if E.TASK_CATEGORY[t] == category], source,
-                           count, (1.0,), first_seed)
 
 
 def table_figure(tasks, cells: dict, path: Path) -> None:
@@ -119,7 +108,7 @@ def run(config: TableMainConfig, workspace: Workspace = Workspace(),
         folders, _ = trained_policies(config.policy, workspace, "table_main", data, POLICIES,
                                       progress)
         train_seconds.extend(policy_record(f).get("seconds_train") for f in folders.values())
-        shapes = test_shapes(task, config.num_test_shapes, config.test_first_seed)
+        shapes = task_test_shapes(task, config.num_test_shapes, (1.0,), config.test_first_seed)
         cases, views = rollout_cases(task, data.demos, shapes, 1.0, config.max_steps_factor)
         cells[task] = {}
         for policy in POLICIES:

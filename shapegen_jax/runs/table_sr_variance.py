@@ -26,11 +26,11 @@ import numpy as np
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation.closed_loop import evaluate_policy, jittered, rollout_cases
+from shapegen_jax.evaluation.heldout import task_test_shapes
 from shapegen_jax.policy.store import load_policy, policy_record
 from shapegen_jax.runs.eval_policy import POLICY_TEST_FIRST_SEED
 from shapegen_jax.runs.policy_setup import (POLICIES, QUICK_POLICY, PolicyDataConfig, task_data,
                                             trained_policies)
-from shapegen_jax.runs.table_main import test_shapes
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.utils.config_flags import save_json
 from shapegen_jax.visualization.figures import plt, save_figure
@@ -87,7 +87,7 @@ def run(config: TableSRVarianceConfig, workspace: Workspace = Workspace(),
     data = task_data(config.policy, workspace, TASK, progress)
     folders, _ = trained_policies(config.policy, workspace, "table_main", data, POLICIES,
                                   progress)
-    shapes = test_shapes(TASK, config.num_instances, config.test_first_seed)
+    shapes = task_test_shapes(TASK, config.num_instances, (1.0,), config.test_first_seed)
     cases, views = rollout_cases(TASK, data.demos, shapes, 1.0, config.max_steps_factor)
     rng = np.random.default_rng(config.seed)
     # Every configuration repeated, each repeat with its own reset: repeat-major.
