@@ -37,23 +37,27 @@ class Member:
     seed: int
     num_episodes: int | None = None
 
+    def __post_init__(self):
+        total = len(self.episodes.episode_ends)
+        if self.num_episodes is not None and not 1 <= self.num_episodes <= total:
+            raise ConfigError(f"num_episodes: {self.num_episodes} of {total} episodes")
+
+    @property
+    def train_ends(self) -> np.ndarray:
+        """episode_ends of the training episodes."""
+        return self.episodes.episode_ends[:self.num_episodes]
+
     @property
     def train_frames(self) -> int:
-        ends = self.episodes.episode_ends
-        return int(ends[(self.num_episodes or len(ends)) - 1])
+        return int(self.train_ends[-1])
 
 
 def prepared(member: Member, fit: PolicyFitConfig
              ) -> tuple[PolicyData, LinearNormalizer, LinearNormalizer]:
     """(the member's normalised PolicyData, its state normaliser, its action normaliser)."""
     episodes, frames = member.episodes, member.train_frames
-    ends = episodes.episode_ends[:member.num_episodes or len(episodes.episode_ends)]
-    if member.num_episodes is not None and not 1 <= member.num_episodes <= len(
-            episodes.episode_ends):
-        raise ConfigError(f"num_episodes: {member.num_episodes} of "
-                          f"{len(episodes.episode_ends)} episodes")
     state, action = episodes.state[:frames], episodes.action[:frames]
-    windows = window_indices(ends, fit.horizon, fit.pad_before, fit.pad_after)
+    windows = window_indices(member.train_ends, fit.horizon, fit.pad_before, fit.pad_after)
     chunks = action_chunks(action, state, windows, fit.obs_horizon, fit.action_frame)
     state_norm, action_norm = LinearNormalizer.fit(state), LinearNormalizer.fit(chunks)
     data = PolicyData(points=episodes.points[:frames], state=state_norm.normalize(state),

@@ -193,7 +193,8 @@ def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_
                       Sequence, cache_file: Path, seed: int = 0) -> dict:
     """evaluate_policy's entry for the policy in `folder` on a cell, from cache_file
     when it was judged for this policy record and cell."""
-    key = content_key(json.dumps(policy_record(folder), sort_keys=True),
+    record = policy_record(folder)
+    key = content_key(json.dumps(record, sort_keys=True),
                       [str(s) for s in shape_names], [str(d) for d in layout_names],
                       [c.max_steps for c in cases], seed)
     if cache_file.is_file():
@@ -202,7 +203,7 @@ def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_
             return cached["entry"]
     policy, observation = load_policy(folder)
     entry, _ = evaluate_policy(policy, observation,
-                               int(policy_record(folder)["stored_points"]), cases, views,
+                               int(record["stored_points"]), cases, views,
                                shape_names, layout_names, jax.random.PRNGKey(seed))
     save_json({"key": key, "entry": entry}, cache_file)
     return entry

@@ -59,6 +59,11 @@ QUICK = {"tasks": ("hang_mug",), "num_test_shapes": 1, "max_steps_factor": 0.3,
          **QUICK_POLICY}
 
 
+def per_seed_total(cell: dict) -> int:
+    """Rollouts of one seed's policy in a cell (instances x layouts)."""
+    return cell["total"] // max(len(cell["per_seed"]), 1)
+
+
 def table_figure(tasks, cells: dict, path: Path) -> None:
     """Success out of 20 per task: bars for the mean over seeds (the spread as an error
     bar), the paper's numbers as open markers."""
@@ -70,8 +75,7 @@ def table_figure(tasks, cells: dict, path: Path) -> None:
         ax.bar(x, means, 0.36, yerr=spread, capsize=3, label=f"{policy} (ours)")
         paper = [PAPER.get(t, {}).get(policy, np.nan) for t in tasks]
         ax.plot(x, paper, "os"[i], mfc="none", mec="k", label=f"{policy} (paper)")
-    per_cell = cells[tasks[0]][POLICIES[0]]["total"] // max(len(cells[tasks[0]][POLICIES[0]]
-                                                                ["per_seed"]), 1)
+    per_cell = per_seed_total(cells[tasks[0]][POLICIES[0]])
     ax.set_xticks(np.arange(len(tasks)), tasks, fontsize=8)
     ax.set_ylim(0, per_cell + 0.5)
     ax.set_ylabel(f"successes of {per_cell}")
@@ -86,8 +90,7 @@ def text_table(tasks, cells: dict) -> str:
         row = [policy]
         for t in tasks:
             seeds = cells[t][policy]["per_seed"]
-            per = cells[t][policy]["total"] // len(seeds)
-            row.append(f"{np.mean(seeds):.1f}/{per} (" + ", ".join(map(str, seeds)) + ")"
+            row.append(f"{np.mean(seeds):.1f}/{per_seed_total(cells[t][policy])} (" + ", ".join(map(str, seeds)) + ")"
                        + (f" [paper {PAPER[t][policy]}]" if t in PAPER else ""))
         lines.append(" | ".join(row))
     return "\n".join(lines)
