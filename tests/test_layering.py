@@ -20,6 +20,7 @@ LAYERS = (
     ("generation",),
     ("policy",),
     ("evaluation",),
+    ("browser",),
     ("runs",),
 )
 LAYER_OF = {name: i for i, names in enumerate(LAYERS) for name in names}

@@ -16,13 +16,14 @@ from shapegen_jax.demo.annotation import (
     load_annotation,
     parse_annotation,
 )
-from shapegen_jax.demo.load import load_canonical_mesh, load_demo
+from shapegen_jax.demo.load import load_canonical_mesh, load_demo, load_recording, with_annotation
 from shapegen_jax.demo.schema import (KEYPOINT_TOLERANCE, RIGIDITY_TOLERANCE, CameraMeta,
                                       DemoObject, SourceDemo)
-from shapegen_jax.demo.write import write_demo
+from shapegen_jax.demo.write import write_annotation, write_demo
 
 __all__ = [
     "KEYPOINT_TOLERANCE", "MODES", "RIGIDITY_TOLERANCE", "Annotation", "CameraMeta",
     "DemoObject", "Functional", "ObjectAnnotation", "SourceDemo", "load_annotation",
-    "load_canonical_mesh", "load_demo", "parse_annotation", "write_demo",
+    "load_canonical_mesh", "load_demo", "load_recording", "parse_annotation", "with_annotation",
+    "write_annotation", "write_demo",
 ]

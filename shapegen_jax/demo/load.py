@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Iterable
@@ -105,6 +106,16 @@ def load_demo(path: str | os.PathLike,
     Returns a SourceDemo. Raises DemoFormatError (one line naming file and field) for
     anything that generation could not use; nothing is generated from a demo that fails.
     """
+    recording = load_recording(path)
+    annotation_path = recording.root / ANNOTATION_FILE
+    return with_annotation(recording, read_json(annotation_path), annotation_path,
+                           library_categories)
+
+
+def load_recording(path: str | os.PathLike) -> SourceDemo:
+    """The demo folder without annotation.json (which may not exist yet: the annotation
+    tool opens a demo before it is annotated): everything load_demo checks but the
+    annotation. Returns a SourceDemo whose `annotation` is None."""
     root = Path(path)
     if not root.is_dir():
         raise DemoFormatError(f"{root}: demo folder does not exist")
@@ -127,25 +138,6 @@ def load_demo(path: str | os.PathLike,
     if (root / RGB_DIR).exists():
         frame_count(root / RGB_DIR, num_frames, reference)
         check_images(root / RGB_DIR, num_frames, camera, RGB_MODES, "an 8-bit RGB PNG")
-
-    annotation_path = root / ANNOTATION_FILE
-    annotation = parse_annotation(read_json(annotation_path), str(annotation_path), num_frames)
-    for name, obj in annotation.objects.items():
-        if name not in meta_objects:
-            raise DemoFormatError(
-                f"{annotation_path}: objects.{name}: not an object of {META_FILE} (it has no "
-                f"pose, mesh or mask); {META_FILE} objects: " + ", ".join(meta_objects))
-        if obj.category != meta_objects[name]["category"]:
-            raise DemoFormatError(
-                f"{annotation_path}: objects.{name}.category: '{obj.category}', but "
-                f"{META_FILE} says '{meta_objects[name]['category']}'")
-    if library_categories is not None:
-        available = sorted(set(library_categories))
-        for name, obj in annotation.objects.items():
-            if obj.functionals and obj.category not in available:
-                raise DemoFormatError(
-                    f"{annotation_path}: objects.{name}.category: the Shape Library has no "
-                    f"'{obj.category}' (library categories: {', '.join(available) or 'none'})")
 
     file_poses = {}
     for name in meta_objects:
@@ -177,13 +169,42 @@ def load_demo(path: str | os.PathLike,
             poses=file_poses[name] @ transforms.invert(file_to_canonical),
             file_to_canonical=file_to_canonical, mesh_path=mesh_path,
             up_axis=entry["up_axis"], front_axis=entry["front_axis"], center=entry["center"])
-    annotation = annotation.transformed(
-        {name: obj.file_to_canonical for name, obj in objects.items()})
-    check_keypoints(annotation, objects, str(annotation_path))
-
     return SourceDemo(root=root, camera=camera, num_frames=num_frames, objects=objects,
                       actions=actions, gripper=gripper, empty_depth=empty_depth,
-                      annotation=annotation, task=task)
+                      annotation=None, task=task)
 
 
-# ----------------------------------------------------------------------------- writing
+def with_annotation(recording: SourceDemo, data, source: str | os.PathLike,
+                    library_categories: Iterable[str] | None = None) -> SourceDemo:
+    """`recording` (load_recording) with the annotation `data` (the parsed JSON, points
+    in the mesh files' frames) validated against it and moved to canonical frames.
+
+    This is THE annotation validator: load_demo reads annotation.json through it, and
+    the annotation tool saves through it. Raises DemoFormatError ("<source>: <field>:
+    <problem>") for everything parse_annotation checks, an annotated object absent from
+    meta.json, a category mismatch, a category the library lacks, and keypoints more
+    than KEYPOINT_TOLERANCE from the scanned mesh.
+    """
+    source = str(source)
+    annotation = parse_annotation(data, source, recording.num_frames)
+    names = list(recording.objects)
+    for name, obj in annotation.objects.items():
+        if name not in recording.objects:
+            raise DemoFormatError(
+                f"{source}: objects.{name}: not an object of {META_FILE} (it has no "
+                f"pose, mesh or mask); {META_FILE} objects: " + ", ".join(names))
+        if obj.category != recording.objects[name].category:
+            raise DemoFormatError(
+                f"{source}: objects.{name}.category: '{obj.category}', but "
+                f"{META_FILE} says '{recording.objects[name].category}'")
+    if library_categories is not None:
+        available = sorted(set(library_categories))
+        for name, obj in annotation.objects.items():
+            if obj.functionals and obj.category not in available:
+                raise DemoFormatError(
+                    f"{source}: objects.{name}.category: the Shape Library has no "
+                    f"'{obj.category}' (library categories: {', '.join(available) or 'none'})")
+    annotation = annotation.transformed(
+        {name: obj.file_to_canonical for name, obj in recording.objects.items()})
+    check_keypoints(annotation, recording.objects, source)
+    return dataclasses.replace(recording, annotation=annotation)

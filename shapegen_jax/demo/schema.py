@@ -201,7 +201,8 @@ class SourceDemo:
       actions: [L, 4, 4] float64, end-effector pose in the base frame.
       gripper: [L] float64, gripper width in metres.
       empty_depth: [H, W] float32 metres, the empty workspace (0 = no reading).
-      annotation: Annotation with every point in its object's canonical frame.
+      annotation: Annotation with every point in its object's canonical frame (None
+        from load_recording, which reads the folder without annotation.json).
       task: meta.json "task", or None.
     """
 
@@ -212,7 +213,7 @@ class SourceDemo:
     actions: np.ndarray
     gripper: np.ndarray
     empty_depth: np.ndarray
-    annotation: Annotation
+    annotation: Annotation | None
     task: str | None = None
 
     @property

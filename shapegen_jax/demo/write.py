@@ -44,7 +44,18 @@ def _write_json(path: Path, data: Any) -> None:
     # A string value that looks like a number list must not be rewritten.
     if json.loads(compact) == json.loads(text):
         text = compact
-    path.write_text(text + "\n", encoding="utf-8")
+    # Atomic: a reader (or a crash) never sees half a file.
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_text(text + "\n", encoding="utf-8")
+    os.replace(temporary, path)
+
+
+def write_annotation(path: str | os.PathLike, data: Any) -> Path:
+    """Writes annotation.json `data` (the paper's schema, JSON-able) atomically, in the
+    layout write_demo uses. Validate first (load.with_annotation): this only writes."""
+    path = Path(path)
+    _write_json(path, data)
+    return path
 
 
 def _expect(name: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
