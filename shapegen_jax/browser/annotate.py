@@ -159,7 +159,8 @@ class AnnotationTool:
         scene = self.server.scene
         self.mesh_handles, self.scene_frames = {}, {}
         for name, obj in self.recording.objects.items():
-            handle = S.add_mesh(scene, f"/annotate/{name}", obj.mesh,
+            shown = S.display_mesh(obj.mesh)
+            handle = S.add_mesh(scene, f"/annotate/{name}", shown,
                                 **S.pose_kwargs(self._mesh_frames[name]))
             handle.on_click(lambda event, name=name: self._on_click(name, event))
             self.mesh_handles[name] = handle
@@ -169,7 +170,7 @@ class AnnotationTool:
             # The posed copy in the scene: its node is moved each frame, its children
             # (mesh, keypoints) stay in the canonical frame.
             self.scene_frames[name] = scene.add_frame(f"/scene/{name}", show_axes=False)
-            S.add_mesh(scene, f"/scene/{name}/mesh", obj.mesh, opacity=0.45)
+            S.add_mesh(scene, f"/scene/{name}/mesh", shown, opacity=0.45)
         self.preview_frame = scene.add_frame("/preview", show_axes=False, visible=False)
 
     def _canonical(self, name: str, file_points) -> np.ndarray:
@@ -501,7 +502,8 @@ class AnnotationTool:
                 return
             self._preview_poses = poses
             scene = self.server.scene
-            S.add_mesh(scene, "/preview/mesh", substitution.mesh, color=(250, 140, 60),
+            S.add_mesh(scene, "/preview/mesh", S.display_mesh(substitution.mesh),
+                       color=(250, 140, 60),
                        opacity=0.8)
             mapped = [p for p in substitution.functional_points if p is not None]
             S.add_points(scene, "/preview/keypoints", np.concatenate(mapped) if mapped

@@ -54,9 +54,11 @@ class EntryDraft:
         if self.mode == DITTO:
             return {"tstamp": int(self.tstamp), "keypoints": DITTO}
         entry: dict[str, Any] = {"tstamp": int(self.tstamp),
-                                 "keypoints": {"mode": self.mode, "points": self.points}}
+                                 "keypoints": {"mode": self.mode,
+                                               "points": [list(p) for p in self.points]}}
         if self.anchor_object is not None:
-            entry["anchor"] = {"object": self.anchor_object, "points": self.anchor_points}
+            entry["anchor"] = {"object": self.anchor_object,
+                               "points": [list(p) for p in self.anchor_points]}
         return entry
 
     def label(self, index: int) -> str:
@@ -82,7 +84,7 @@ class ObjectDraft:
     def to_json(self) -> dict:
         return {"category": self.category, "gripped": bool(self.gripped),
                 "gripper_keypoint": (None if self.gripper_keypoint is None
-                                     else [self.gripper_keypoint]),
+                                     else [list(self.gripper_keypoint)]),
                 "functionals": [f.to_json() for f in self.functionals]}
 
 
@@ -140,7 +142,8 @@ class AnnotationDraft:
         return cls({name: ObjectDraft(category, False) for name, category in categories.items()})
 
     def to_json(self) -> dict:
-        """The paper's schema (lists and numbers; not yet validated)."""
+        """The paper's schema (new lists and numbers, so later edits do not change it;
+        not yet validated)."""
         return {"objects": {name: obj.to_json() for name, obj in self.objects.items()},
                 "other_foreground_objects": list(self.other_foreground_objects)}
 

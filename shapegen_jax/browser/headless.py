@@ -29,6 +29,7 @@ from selenium.webdriver.common.by import By
 
 from shapegen_jax.browser.scene import url
 from shapegen_jax.errors import ShapeGenError
+from shapegen_jax.geometry import transforms as T
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome")
 DRIVERS = ("chromedriver", "chromium-driver")
@@ -154,21 +155,17 @@ class HeadlessBrowser:
         return path
 
 
-def project(points: np.ndarray, position: np.ndarray, look_at: np.ndarray,
-            up: np.ndarray, fov: float, width: int, height: int) -> np.ndarray:
+def project(points: np.ndarray, position: np.ndarray, wxyz: np.ndarray, fov: float,
+            width: int, height: int) -> np.ndarray:
     """Pixels [N, 2] (x right, y down, origin top-left) of world points [N, 3] seen by a
-    viser camera at `position` looking at `look_at` with `up` and vertical field of
-    view `fov` (radians), on a width x height canvas."""
-    forward = np.asarray(look_at, float) - np.asarray(position, float)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.asarray(up, float))
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    relative = np.asarray(points, float) - np.asarray(position, float)
-    depth = relative @ forward
+    viser camera (client.camera's position, wxyz and vertical field of view in radians:
+    P_world = R P_camera + t, the camera looking along its +z with +y down, as OpenCV)
+    on a width x height canvas."""
+    rotation = T.quaternion_to_matrix(np.asarray(wxyz, float))
+    camera = (np.asarray(points, float) - np.asarray(position, float)) @ rotation
     focal = 0.5 * height / np.tan(0.5 * fov)
-    return np.stack([0.5 * width + focal * (relative @ right) / depth,
-                     0.5 * height + focal * (relative @ down) / depth], -1)
+    return np.stack([0.5 * width + focal * camera[:, 0] / camera[:, 2],
+                     0.5 * height + focal * camera[:, 1] / camera[:, 2]], -1)
 
 
 __all__ = ["BrowserUnavailable", "HeadlessBrowser", "project"]

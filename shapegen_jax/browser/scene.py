@@ -13,6 +13,7 @@ import time
 from typing import Callable
 
 import numpy as np
+import open3d as o3d
 import trimesh
 import viser
 
@@ -29,6 +30,8 @@ ANCHOR_COLOR = (40, 200, 90)
 FINGER_COLOR = (60, 60, 60)
 # Points drawn per back-projected frame: enough to read the scene, few enough to send.
 MAX_SCENE_POINTS = 40_000
+# Meshes drawn in the browser: the page's CPU WebGL redraws every face.
+DISPLAY_MAX_FACES, DISPLAY_CELLS = 30_000, 40
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -128,8 +131,9 @@ def add_gripper(scene, name: str, ee_pose: np.ndarray, width: float) -> None:
     scene.add_frame(f"{name}/ee", axes_length=0.04, axes_radius=0.002, **pose_kwargs(ee_pose))
     for i, box in enumerate(W.finger_boxes(ee_pose, width)):
         mesh = trimesh.creation.box(extents=box.size)
-        scene.add_mesh_simple(f"{name}/finger_{i}", mesh.vertices, mesh.faces,
-                              color=FINGER_COLOR, **pose_kwargs(box.pose))
+        add_mesh(scene, f"{name}/finger_{i}", (mesh.vertices.astype(np.float32),
+                                              mesh.faces.astype(np.uint32)),
+                 color=FINGER_COLOR, **pose_kwargs(box.pose))
 
 
 def add_points(scene, name: str, points, color, size: float = 0.006, **pose):
@@ -139,11 +143,28 @@ def add_points(scene, name: str, points, color, size: float = 0.006, **pose):
                                  point_shading="flat", **pose)
 
 
-def add_mesh(scene, name: str, mesh: trimesh.Trimesh, color=OBJECT_COLOR,
+def display_mesh(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices [V, 3] float32, faces [F, 3] uint32) to draw. A mesh of more than
+    DISPLAY_MAX_FACES is simplified by vertex clustering on a grid of 1/DISPLAY_CELLS
+    of its largest extent (2.5 mm on a 10 cm mug: 40 ms, where quadric decimation of a
+    230k-face marching-cubes mesh takes 2.6 s). Clicks are cast against the full mesh."""
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if len(faces) > DISPLAY_MAX_FACES:
+        legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
+                                           o3d.utility.Vector3iVector(faces))
+        legacy = legacy.simplify_vertex_clustering(
+            voxel_size=float(np.max(mesh.extents)) / DISPLAY_CELLS)
+        vertices, faces = np.asarray(legacy.vertices), np.asarray(legacy.triangles)
+    return vertices.astype(np.float32), faces.astype(np.uint32)
+
+
+def add_mesh(scene, name: str, mesh: tuple[np.ndarray, np.ndarray], color=OBJECT_COLOR,
              opacity: float | None = None, **pose):
-    return scene.add_mesh_simple(name, np.asarray(mesh.vertices, np.float32),
-                                 np.asarray(mesh.faces, np.uint32), color=color,
-                                 opacity=opacity, **pose)
+    """Draws display_mesh's (vertices, faces), without shadows (costly, and they hide
+    the keypoints)."""
+    vertices, faces = mesh
+    return scene.add_mesh_simple(name, vertices, faces, color=color, opacity=opacity,
+                                 cast_shadow=False, receive_shadow=False, **pose)
 
 
 class FramePlayer:
@@ -197,6 +218,6 @@ class FramePlayer:
         self._stop.set()
 
 
-__all__ = ["FramePlayer", "add_gripper", "add_mesh", "add_points", "depth_cloud",
+__all__ = ["FramePlayer", "add_gripper", "add_mesh", "add_points", "depth_cloud", "display_mesh",
            "fingertips", "frame_view", "free_port", "height_colors", "pose_kwargs", "set_pose",
            "start_server", "url"]

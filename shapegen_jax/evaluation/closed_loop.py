@@ -22,6 +22,7 @@ poses by Gram-Schmidt on the two rotation columns (writer.rows_to_poses).
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 import time
 from typing import Sequence
 
@@ -33,7 +34,7 @@ from shapegen_jax.demo.schema import CameraMeta
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import cropped_clouds
-from shapegen_jax.generation.writer import pose_rows, rows_to_poses
+from shapegen_jax.generation.writer import EpisodeWriter, pose_rows, rows_to_poses
 from shapegen_jax.policy.dataset import ObservationConfig, in_points_frame, policy_points
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.visualization.figures import point_sets_figure
@@ -73,7 +74,9 @@ class PolicyController:
         self.noise = np.random.default_rng(int(jax.random.randint(key, (), 0, 2 ** 30)))
         self.frames = 0
         self.inference_seconds: list[float] = []   # per act call (one chunk for the batch)
-        self.first_clouds: list[np.ndarray] = []   # rollout 0's observations, for figures
+        # Per rollout, what it observed: (stored cloud [N, 3] base frame, state row [S]),
+        # for figures and for the viewer's rollout files (write_rollouts).
+        self.observed: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in self.views]
 
     def observe(self, index: int, frame, ee_pose: np.ndarray, width: float):
         depth = frame.depth
@@ -87,9 +90,9 @@ class PolicyController:
         points = in_points_frame(policy_points(stored[None], self.observation, seed=self.frames),
                                  ee_pose[None, :3, 3], self.observation)[0]
         self.frames += 1
-        if index == 0:
-            self.first_clouds.append(points)
-        return points, pose_rows(ee_pose[None], np.array([width]))[0]
+        state = pose_rows(ee_pose[None], np.array([width]))[0]
+        self.observed[index].append((stored, state))
+        return points, state
 
     def act(self, histories):
         points = np.stack([[h[0] for h in history] for history in histories])  # [B, To, N, 3]
@@ -133,9 +136,9 @@ def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: floa
 def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_points: int,
                     cases: Sequence[RolloutCase], views: Sequence[CameraView],
                     shape_names: Sequence, layout_names: Sequence, key: jax.Array,
-                    depth_noise: float = 0.0) -> tuple[dict, list[np.ndarray]]:
-    """One policy on a table cell (rollout_cases' shape-major cases): (its entry,
-    rollout 0's observations). The entry has success and total, per_instance and
+                    depth_noise: float = 0.0) -> tuple[dict, list]:
+    """One policy on a table cell (rollout_cases' shape-major cases): (its entry, what
+    each rollout observed: PolicyController.observed). The entry has success and total, per_instance and
     per_layout successes, failure reasons, every rollout's verdict, rollouts per
     second and the median inference ms per chunk (the first call, which compiles,
     left out)."""
@@ -157,11 +160,25 @@ def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_point
              "seconds": seconds, "rollouts_per_second": len(results) / seconds,
              "inference_ms_per_chunk": 1000 * float(np.median(
                  controller.inference_seconds[1:] or controller.inference_seconds))}
-    return entry, controller.first_clouds
+    return entry, controller.observed
+
+
+def write_rollouts(path, observed: Sequence, entry: dict, policy_name: str = "") -> Path:
+    """The rollouts of a cell as a zarr of the generated datasets' layout, one episode
+    per rollout, whose frames are the frames the policy observed (the stored cloud, base
+    frame, and the EE pose and width then); each episode's metadata is its verdict
+    (shape, layout, success, reason, steps) with "rollout": true. experiments/view.py
+    plays it."""
+    writer = EpisodeWriter(path, num_points=len(observed[0][0][0]))
+    for seen, verdict in zip(observed, entry["rollouts"]):
+        states = np.stack([state for _, state in seen])
+        writer.add_episode(np.stack([cloud for cloud, _ in seen]), rows_to_poses(states),
+                           states[:, -1], {**verdict, "rollout": True, "policy": policy_name})
+    return Path(path)
 
 
 def rollout_figure(clouds: Sequence[np.ndarray], path) -> None:
-    """Four of a rollout's observations [N, 3] (evenly spaced in time) as a PNG,
+    """Four of a rollout's observed clouds [N, 3] (evenly spaced in time) as a PNG,
     coloured by height above the table, so the gripper and the lifted object stand out."""
     picks = np.unique(np.linspace(0, len(clouds) - 1, 4).round().astype(int))
     chosen = [clouds[i] for i in picks]

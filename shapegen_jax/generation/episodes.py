@@ -17,10 +17,18 @@ from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, Sub
                                                   substitutions)
 from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.geometry.raycast import ObjectRenderer
+from shapegen_jax.training.fit_warp import LOSS_TERMS
+
+
+def plug_losses(plugged: PointMapper) -> dict | None:
+    """The last loss terms of S_a's warp W_a0 by name (LOSS_TERMS), or None for a
+    mapper that is not a trained warp (a correspondence baseline)."""
+    losses = getattr(plugged, "final_losses", None)
+    return dict(zip(LOSS_TERMS, map(float, losses))) if losses else None
 
 
 def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
-                     config: GenerationConfig, length: int) -> dict:
+                     config: GenerationConfig, length: int, losses: dict | None = None) -> dict:
     functionals = demo.annotation.objects[substitution.object_name].functionals
     anchor = substitution.anchor
     return {
@@ -39,6 +47,7 @@ def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
         "anchor_scale": None if anchor is None else anchor.scale,
         "anchor_scale_factor": None if anchor is None else anchor.scale_factor,
         "anchor_pose_t0": None if plan.anchor_poses is None else plan.anchor_poses[0].tolist(),
+        "plug_losses": losses,
     }
 
 
@@ -88,7 +97,8 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
         t_write = time.perf_counter()
         length = frames.length
         writer.add_episode(points, plan.actions[:length], demo.gripper[:length],
-                           episode_metadata(demo, sub, plan, config, length))
+                           episode_metadata(demo, sub, plan, config, length,
+                                            plug_losses(plugged)))
         timings["write"] = timings.get("write", 0.0) + time.perf_counter() - t_write
         renderers.pop(id(sub.mesh), None)
         episodes.append({"shape": sub.shape_name, "scale": sub.scale,

@@ -98,9 +98,12 @@ class Episodes:
         return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
 
 
-def read_zarr(path: str | Path) -> tuple[zarr.Array, np.ndarray, np.ndarray, np.ndarray]:
+def read_zarr(path: str | Path, absolute_actions: bool = True
+              ) -> tuple[zarr.Array, np.ndarray, np.ndarray, np.ndarray]:
     """The zarr at `path`, validated: (point_cloud array (lazy) [T, N, 3], state [T, S],
-    action [T, A], episode_ends [E]). DatasetError names the file and field."""
+    action [T, A], episode_ends [E]). DatasetError names the file and field.
+    absolute_actions: refuse a zarr of delta actions (the policy predicts poses; the
+    viewer, which shows states, reads either)."""
     path = Path(path)
     if not (path / ".zgroup").is_file():
         raise DatasetError(f"{path}: not a zarr group (no .zgroup)")
@@ -109,7 +112,7 @@ def read_zarr(path: str | Path) -> tuple[zarr.Array, np.ndarray, np.ndarray, np.
     for key in (POINTS_KEY, state_key, ACTION_KEY, ENDS_KEY):
         if key not in root:
             raise DatasetError(f"{path}: {key}: missing")
-    if root.attrs.get("action_mode", "absolute") != "absolute":
+    if absolute_actions and root.attrs.get("action_mode", "absolute") != "absolute":
         raise DatasetError(f"{path}: action_mode {root.attrs['action_mode']}: this policy "
                            "predicts absolute poses; write the zarr with --action_mode absolute")
     points, state, action = root[POINTS_KEY], root[state_key][:], root[ACTION_KEY][:]

@@ -9,7 +9,9 @@ tables' 12000 so no policy test object is a replay test object), each at the lay
 of the task's source demos <workdir>/demos/<task>_0.. (made if missing), in lockstep
 (world/rollout.py, evaluation/closed_loop.py). The verdict of each rollout is replay's.
 Prints success per test object and per layout with failure reasons; writes
-metrics.json, config.json and rollout.png (rollout 0's observations).
+metrics.json, config.json, rollout.png (rollout 0's observations) and, per policy,
+rollouts_<policy>.zarr: what each rollout observed, with its verdict, for
+`python experiments/view.py --rollouts <out_dir>/rollouts_<policy>.zarr`.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from pathlib import Path
 import jax
 
 from shapegen_jax.errors import ConfigError, MissingInputError
-from shapegen_jax.evaluation.closed_loop import evaluate_policy, rollout_cases, rollout_figure
+from shapegen_jax.evaluation.closed_loop import (evaluate_policy, rollout_cases,
+                                                 rollout_figure, write_rollouts)
 from shapegen_jax.evaluation.heldout import task_test_shapes
 from shapegen_jax.policy.store import POLICY_FILE, load_policy, policy_record
 from shapegen_jax.runs import inputs
@@ -81,20 +84,21 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
                                  config.max_steps_factor)
     metrics: dict = {"task": config.task, "test_shapes": [s.seed for s in shapes],
                      "layouts": [str(d) for d in demos], "policies": {}}
+    out = config.results_dir(workspace)
     figure_clouds = None
     for folder in folders:
         policy, observation = load_policy(folder, config.inference_steps or None)
-        entry, clouds = evaluate_policy(
+        entry, observed = evaluate_policy(
             policy, observation, int(policy_record(folder).get("stored_points", 8192)), cases,
             views, [s.seed for s in shapes], [d.name for d in demos],
             jax.random.PRNGKey(config.seed))
         metrics["policies"][folder.name] = entry
+        write_rollouts(out / f"rollouts_{folder.name}.zarr", observed, entry, str(folder))
         if progress:
             print(f"{folder}: {entry['success']}/{entry['total']}; per test object "
                   f"{entry['per_instance']} (of {len(demos)}), per layout {entry['per_layout']}; "
                   f"failures {entry['reasons']}")
-        figure_clouds = figure_clouds or clouds
-    out = config.results_dir(workspace)
+        figure_clouds = figure_clouds or [cloud for cloud, _ in observed[0]]
     if figure_clouds:
         rollout_figure(figure_clouds, out / "rollout.png")
     save_json(metrics, out / "metrics.json")

@@ -1,0 +1,343 @@
+"""The browser tools: the annotation draft's edits and undo, the annotation tool and the
+viewer, in a real headless Chromium (browser/headless.py). A browser that cannot start
+fails these tests with its one-line reason; they never skip."""
+
+import json
+from pathlib import Path
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import open3d as o3d
+from PIL import Image
+import pytest
+
+from shapegen_jax.browser.annotate import (TARGET_GRIPPER, TARGET_POINTS, AnnotationTool,
+                                           grasp_frame)
+from shapegen_jax.browser.draft import AnnotationDraft
+from shapegen_jax.browser.headless import HeadlessBrowser, project
+from shapegen_jax.browser.scene import start_server
+from shapegen_jax.browser.view import Viewer, open_episodes
+from shapegen_jax.demo import load_demo, load_recording, write_annotation
+from shapegen_jax.demo.annotation import read_json
+from shapegen_jax.errors import DatasetError, DemoFormatError
+from shapegen_jax.evaluation.closed_loop import write_rollouts
+from shapegen_jax.generation.writer import EpisodeWriter
+from shapegen_jax.geometry import transforms as T
+from shapegen_jax.runs import make_demo
+from shapegen_jax.runs.workspace import Workspace
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    workspace = Workspace(root=str(tmp_path_factory.mktemp("browser")), quick=True)
+    make_demo.make_demos("hang_mug", workspace, num_demos=1, progress=False)
+    return workspace
+
+
+@pytest.fixture
+def demo_dir(workspace, tmp_path):
+    """A fresh copy of the built-in quick hang_mug demo (tests write its annotation)."""
+    return Path(shutil.copytree(workspace.demo("hang_mug"), tmp_path / "hang_mug_0"))
+
+
+@pytest.fixture(scope="module")
+def headless():
+    with HeadlessBrowser(width=900, height=640) as browser:
+        yield browser
+
+
+@pytest.fixture
+def browser(headless):
+    """The module's browser; its page is emptied after each test, so it does not keep
+    drawing (CPU WebGL) while other tests run."""
+    yield headless
+    headless.driver.get("about:blank")
+
+
+@pytest.fixture
+def tool(demo_dir):
+    server = start_server("127.0.0.1", 0)
+    try:
+        yield AnnotationTool(load_recording(demo_dir), server)
+    finally:
+        server.stop()
+
+
+def visible_vertex(tool, name, camera, size):
+    """(vertex index, its pixel) of a vertex of `name`'s clickable mesh that the camera
+    sees face-on (so a click one pixel off still lands on the same face), near the
+    middle of the view."""
+    mesh = tool.recording.objects[name].mesh
+    frame = tool._mesh_frames[name]
+    vertices = T.apply(frame, np.asarray(mesh.vertices))
+    normals = np.asarray(mesh.vertex_normals) @ frame[:3, :3].T
+    position = np.asarray(camera.position)
+    rays = vertices - position
+    distance = np.linalg.norm(rays, axis=1)
+    rays /= distance[:, None]
+    to_mesh = T.invert(frame)
+    caster = o3d.t.geometry.RaycastingScene()
+    caster.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                         o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    local = np.concatenate([T.apply(to_mesh, np.repeat(position[None], len(rays), 0)),
+                            rays @ to_mesh[:3, :3].T], 1).astype(np.float32)
+    hit = caster.cast_rays(o3d.core.Tensor(local))["t_hit"].numpy()
+    visible = (np.abs(hit - distance) < 1e-4) & (np.sum(normals * -rays, 1) > 0.7)
+    pixels = project(vertices, position, camera.wxyz, camera.fov, *size)
+    score = np.where(visible, np.linalg.norm(pixels - np.array(size) / 2, axis=1), np.inf)
+    k = int(np.argmin(score))
+    assert np.isfinite(score[k]), "no vertex faces the camera"
+    return k, pixels[k]
+
+
+def wait_until(condition, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+# ------------------------------------------------------------------------------- draft
+
+
+def test_draft_round_trip_leaves_the_builtin_annotation_unchanged(demo_dir, tmp_path):
+    path = demo_dir / "annotation.json"
+    data = read_json(path)
+    draft = AnnotationDraft.from_json(data)
+    assert draft.to_json() == data
+    out = write_annotation(tmp_path / "annotation.json", draft.to_json())
+    assert out.read_bytes() == path.read_bytes()
+
+
+def test_every_draft_edit_is_undone_in_order(demo_dir):
+    data = read_json(demo_dir / "annotation.json")
+    draft = AnnotationDraft.from_json(data)
+    states = [draft.to_json()]
+    draft.set_gripper_keypoint("mug", [0.01, 0.02, 0.03])
+    states.append(draft.to_json())
+    index = draft.add_functional("mug", 5, "rigid")
+    states.append(draft.to_json())
+    for point in ([0.0, 0.0, 0.1], [0.03, 0.0, 0.1], [0.0, 0.03, 0.1]):
+        draft.add_point("mug", index, point)
+        states.append(draft.to_json())
+    draft.set_mode("mug", index, "simple")
+    states.append(draft.to_json())
+    draft.move_functional("mug", index, 30)
+    states.append(draft.to_json())
+    draft.remove_last_point("mug", 0)
+    states.append(draft.to_json())
+    draft.delete_functional("mug", 1)
+    states.append(draft.to_json())
+    assert len({json.dumps(s) for s in states}) == len(states)   # each edit changed it
+    for expected in reversed(states[:-1]):
+        assert draft.undo()
+        assert draft.to_json() == expected
+    assert not draft.undo()
+    assert draft.to_json() == data
+
+
+def test_draft_keeps_entries_in_frame_order(demo_dir):
+    draft = AnnotationDraft.from_json(read_json(demo_dir / "annotation.json"))
+    tstamps = [e.tstamp for e in draft.objects["mug"].functionals]
+    index = draft.add_functional("mug", tstamps[1] + 1)
+    assert index == 2
+    assert [e.tstamp for e in draft.objects["mug"].functionals] == sorted(tstamps + [tstamps[1] + 1])
+    with pytest.raises(DemoFormatError, match="mode 'twist' unknown"):
+        draft.add_functional("mug", 3, "twist")
+    with pytest.raises(DemoFormatError, match="no object 'kettle'"):
+        draft.set_gripper_keypoint("kettle", [0, 0, 0])
+
+
+# -------------------------------------------------------------------- annotation tool
+
+
+def test_grasp_frame_is_the_first_closed_frame():
+    assert grasp_frame(np.array([0.08, 0.08, 0.05, 0.01, 0.0102, 0.08])) == 3
+    assert grasp_frame(np.full(6, 0.08)) is None
+
+
+def test_tool_click_places_the_ray_hit_in_the_mesh_file_frame(tool):
+    mesh = tool.recording.objects["mug"].mesh
+    frame = tool._mesh_frames["mug"]
+    # A ray straight down onto the mug's top, through a vertex of its rim.
+    top = int(np.argmax(mesh.vertices[:, 2]))
+    target = T.apply(frame, mesh.vertices[top][None])[0]
+    tool.target_dropdown.value = TARGET_GRIPPER
+    point = tool.click("mug", target + [0, 0, 0.3], [0, 0, -1])
+    assert np.linalg.norm(point - mesh.vertices[top]) < 1e-4   # file frame = canonical here
+    assert tool.draft.objects["mug"].gripper_keypoint == pytest.approx(point.tolist())
+    assert tool.click("mug", target + [0, 0, 0.3], [0, 0, 1]) is None   # pointing away
+    # The rim is far from the handle the fingers hold.
+    assert tool._check_gripper_keypoint() is not None
+    tool.undo()
+    assert tool._check_gripper_keypoint() is None
+
+
+def test_tool_entry_points_go_to_the_selected_entry(tool):
+    mesh = tool.recording.objects["mug"].mesh
+    frame = tool._mesh_frames["mug"]
+    tool.player.show(7)
+    index = tool.add_entry()
+    entry = tool.draft.objects["mug"].functionals[index]
+    assert entry.tstamp == 7 and tool.target_dropdown.value == TARGET_POINTS
+    top = T.apply(frame, mesh.vertices[int(np.argmax(mesh.vertices[:, 2]))][None])[0]
+    tool.click("mug", top + [0, 0, 0.3], [0, 0, -1])
+    assert len(tool.draft.objects["mug"].functionals[index].points) == 1
+
+
+def test_tool_saves_a_valid_annotation_and_refuses_an_invalid_one(tool, demo_dir):
+    path = demo_dir / "annotation.json"
+    before = path.read_bytes()
+    tool.draft.set_mode("mug", 0, "ditto")
+    assert not tool.save()
+    assert '"ditto" in the first entry' in tool.messages[-1]
+    assert path.read_bytes() == before
+    tool.undo()
+    tool.draft.move_functional("mug", 1, 9)
+    assert tool.save()
+    assert [f.tstamp for f in load_demo(demo_dir).annotation.objects["mug"].functionals][1] == 9
+
+
+# ------------------------------------------------------------------ in a real browser
+
+
+def test_click_in_the_browser_records_the_vertex_under_the_pointer(tool, browser):
+    browser.open(tool.server)
+    client = list(tool.server.get_clients().values())[-1]
+    frame = tool._mesh_frames["mug"]
+    centre = T.apply(frame, tool.recording.objects["mug"].mesh.bounds.mean(0)[None])[0]
+    client.camera.fov = np.deg2rad(40.0)
+    client.camera.up_direction = (0.0, 0.0, 1.0)
+    client.camera.position = centre + np.array([-0.35, -0.05, 0.12])
+    client.camera.look_at = centre   # after position: viser moves look_at with it
+    assert wait_until(lambda: np.allclose(client.camera.look_at, centre, atol=1e-6))
+    time.sleep(0.5)
+    k, pixel = visible_vertex(tool, "mug", client.camera, browser.canvas_size())
+    tool.target_dropdown.value = TARGET_GRIPPER
+    tool.draft.set_gripper_keypoint("mug", None)
+    browser.click_canvas(*pixel)
+    assert wait_until(lambda: tool.draft.objects["mug"].gripper_keypoint is not None)
+    recorded = np.asarray(tool.draft.objects["mug"].gripper_keypoint)
+    vertex = tool.recording.objects["mug"].mesh.vertices[k]
+    assert np.linalg.norm(recorded - vertex) < 0.002
+
+
+def test_save_through_the_page_writes_what_load_demo_reads(tool, browser, demo_dir):
+    browser.open(tool.server)
+    tool.draft.move_functional("mug", 1, 10)
+    browser.click_button("Save")
+    assert browser.wait_for_text("saved ")
+    demo = load_demo(demo_dir)
+    assert [f.tstamp for f in demo.annotation.objects["mug"].functionals][1] == 10
+
+
+def test_invalid_save_shows_the_error_and_writes_nothing(demo_dir, browser):
+    (demo_dir / "annotation.json").unlink()
+    server = start_server("127.0.0.1", 0)
+    try:
+        tool = AnnotationTool(load_recording(demo_dir), server)
+        browser.open(server)
+        tool.draft.set_gripped("mug", True)   # gripped, but no gripper keypoint yet
+        browser.click_button("Save")
+        assert browser.wait_for_text("not saved")
+        assert "gripper_keypoint: missing, but the object is gripped" in browser.page_text()
+        assert not (demo_dir / "annotation.json").exists()
+        assert not list(demo_dir.glob(".*.tmp"))
+    finally:
+        server.stop()
+
+
+# ---------------------------------------------------------------------------- viewer
+
+
+def tiny_zarr(path, lengths=(4, 6)):
+    writer = EpisodeWriter(path, num_points=16)
+    rng = np.random.default_rng(0)
+    for i, length in enumerate(lengths):
+        poses = np.tile(np.eye(4), (length, 1, 1))
+        poses[:, :3, 3] = rng.uniform(-0.2, 0.2, (length, 3))
+        writer.add_episode(rng.uniform(-0.3, 0.3, (length, 16, 3)), poses,
+                           np.linspace(0.08, 0.01, length),
+                           {"source_demo": "demos/hang_mug_0", "shape": f"mug_{i:05d}",
+                            "scale": 1.2, "plug_losses": {"sdf": 1e-4}})
+    return path, poses
+
+
+def test_viewer_plays_zarr_frames_and_shows_episode_metadata(tmp_path, browser):
+    path, last_poses = tiny_zarr(tmp_path / "tiny.zarr")
+    episodes = open_episodes(path)
+    assert [episodes.length(e) for e in range(2)] == [4, 6]
+    cloud, pose, width = episodes.frame(1, 5)
+    assert cloud.shape == (16, 3)
+    assert np.allclose(pose, last_poses[5], atol=1e-5) and width == pytest.approx(0.01)
+    server = start_server("127.0.0.1", 0)
+    try:
+        viewer = Viewer([episodes], server)
+        labels = list(viewer.choices)
+        assert labels == ["tiny.zarr #0: mug_00000 x1.2", "tiny.zarr #1: mug_00001 x1.2"]
+        viewer.select(labels[0], labels[1])
+        assert viewer.player.num_frames == 6   # the longer of the two
+        browser.open(server)
+        assert browser.wait_for_text("mug_00001")
+        assert "plug_losses" in browser.page_text()
+    finally:
+        server.stop()
+
+
+def test_viewer_labels_rollouts_with_their_verdicts(tmp_path):
+    observed = [[(np.zeros((8, 3)), np.r_[0.4, 0, 0.2, 1, 0, 0, 0, 1, 0, 0.05])] * 3] * 2
+    entry = {"rollouts": [{"shape": 13000, "layout": "hang_mug_0", "success": True,
+                           "reason": None, "steps": 30},
+                          {"shape": 13001, "layout": "hang_mug_0", "success": False,
+                           "reason": "not_grasped", "steps": 30}]}
+    episodes = open_episodes(write_rollouts(tmp_path / "rollouts_seed_0.zarr", observed, entry))
+    assert [episodes.label(e) for e in range(2)] == [
+        "rollouts_seed_0.zarr #0: shape 13000 at hang_mug_0, success",
+        "rollouts_seed_0.zarr #1: shape 13001 at hang_mug_0, fail (not_grasped)"]
+    with pytest.raises(DatasetError, match="neither a zarr"):
+        open_episodes(tmp_path)
+
+
+def test_demo_folder_plays_as_one_episode(demo_dir):
+    episodes = open_episodes(demo_dir)
+    recording = load_recording(demo_dir)
+    assert episodes.num_episodes == 1 and episodes.length(0) == recording.num_frames
+    cloud, pose, width = episodes.frame(0, 3)
+    assert np.allclose(pose, recording.actions[3], atol=1e-6)
+    assert width == pytest.approx(recording.gripper[3])
+    assert len(cloud) > 0
+
+
+# ----------------------------------------------------------------------- the scripts
+
+
+def screenshot_has_a_scene(path: Path) -> bool:
+    image = np.asarray(Image.open(path).convert("RGB"))
+    return image.shape[0] > 100 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
+
+
+@pytest.mark.parametrize("script", ["annotate.py", "view.py"])
+def test_scripts_write_a_screenshot_of_their_page(script, workspace, tmp_path):
+    demo = workspace.demo("hang_mug")
+    out = tmp_path / "page.png"
+    args = (["--demo", str(demo)] if script == "annotate.py" else [str(demo)])
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / script), *args,
+                             "--port", "0", "--screenshot", str(out)],
+                            capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert screenshot_has_a_scene(out)
+
+
+def test_view_script_bad_path_is_one_line(tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / "view.py"),
+                             str(tmp_path / "missing"), "--port", "0"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1].startswith("DatasetError: ")
