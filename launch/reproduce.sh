@@ -19,5 +19,10 @@ $py experiments/train_library.py --category kettle
 $py experiments/table_realism.py
 $py experiments/table_ablation.py
 $py experiments/table_runtime.py
+$py experiments/generate.py   # generated/hang_mug_0.zarr, the README's main command
+$py experiments/annotate.py --library libraries/mug --preview_shape mug_00003 \
+    --preview_scale 1.2 --frame 120 --port 0 --screenshot results/browser/annotate.png
+$py experiments/view.py demos/hang_mug_0 --compare generated/hang_mug_0.zarr --beside 12 \
+    --frame 120 --port 0 --screenshot results/browser/view.png
 $py experiments/table_main.py
 $py experiments/table_sr_variance.py

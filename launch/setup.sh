@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Sets up a fresh machine: the system library open3d needs, a virtual environment in
-# .venv, and the pinned requirements. Safe to run again: every step is skipped when done.
+# Sets up a fresh machine: the system library open3d needs, Chromium for the browser
+# tools' tests, a virtual environment in .venv, and the pinned requirements. Safe to run
+# again: every step is skipped when done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -12,6 +13,17 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
       (apt-get update -qq >/dev/null && apt-get install -y -qq libusb-1.0-0 >/dev/null)
   else
     echo "[setup] warning: libusb-1.0 is missing and apt-get is unavailable; open3d may fail to import" >&2
+  fi
+fi
+
+# The browser tools' tests drive Debian's Chromium headless (shapegen_jax/browser/headless.py).
+if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1; then
+    echo "[setup] installing chromium and chromium-driver (browser tests, screenshots)"
+    (apt-get install -y -qq chromium chromium-driver >/dev/null 2>&1) || \
+      (apt-get update -qq >/dev/null && apt-get install -y -qq chromium chromium-driver >/dev/null)
+  else
+    echo "[setup] warning: chromium/chromedriver missing and apt-get is unavailable; the browser tests will fail" >&2
   fi
 fi
 

@@ -496,6 +496,9 @@ def test_generate_quick_end_to_end(tmp_path, quick_workspace):
     assert len(ends) == 4 and ends[-1] == root["data/point_cloud"].shape[0]
     assert root["data/point_cloud"].shape[1:] == (1024, 3)
     assert [e["scale"] for e in root.attrs["episodes"]] == [0.8, 1.2, 0.8, 1.2]
+    # Every episode records W_a0's last losses (the viewer shows them).
+    assert all(set(e["plug_losses"]) == {"sdf", "pw", "pp", "cov"}
+               for e in root.attrs["episodes"])
     assert (out_dir / "generated.png").is_file() and (out_dir / "generated.gif").is_file()
     # A missing demo given by path is one line on stderr, exit 1.
     bad = subprocess.run([sys.executable, str(script), "--demo", str(tmp_path / "nope")],

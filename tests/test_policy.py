@@ -22,6 +22,7 @@ from shapegen_jax.policy.dataset import (ObservationConfig, action_chunks, in_po
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.policy.store import load_policy, save_policy
+from shapegen_jax.browser.view import open_zarr
 from shapegen_jax.runs import eval_policy
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import (PolicyData, PolicyFitConfig, fit_policies,
@@ -272,7 +273,8 @@ def test_policy_controls_a_rollout_through_the_generation_observation_path():
 
 def test_eval_policy_quick_reports_cells(tmp_path):
     """eval_policy on a saved (untrained) policy: every rollout is judged, per test
-    object and per layout, and the figure is written."""
+    object and per layout, and the figure and the rollouts zarr (for the viewer) are
+    written."""
     workspace = Workspace(str(tmp_path), quick=True)
     policy = tiny_policy()
     folder = save_policy(tmp_path / "policies" / "quick" / "hang_mug" / "seed_0", policy,
@@ -282,7 +284,12 @@ def test_eval_policy_quick_reports_cells(tmp_path):
     entry = metrics["policies"]["seed_0"]
     assert entry["total"] == 1 and entry["per_instance"] == [entry["success"]]
     assert sum(entry["reasons"].values()) == 1 and entry["rollouts"][0]["steps"] > 1
-    assert (tmp_path / "results" / "quick" / "eval_policy_hang_mug" / "rollout.png").is_file()
+    out = tmp_path / "results" / "quick" / "eval_policy_hang_mug"
+    assert (out / "rollout.png").is_file()
+    rollouts = open_zarr(out / "rollouts_seed_0.zarr")
+    assert rollouts.num_episodes == 1 and rollouts.metadata[0]["rollout"] is True
+    assert rollouts.metadata[0]["reason"] == entry["rollouts"][0]["reason"]
+    assert rollouts.states.shape[1] == 10 and rollouts.clouds.shape[1:] == (256, 3)
     assert folder.name == "seed_0"
 
 

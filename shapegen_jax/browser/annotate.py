@@ -483,6 +483,17 @@ class AnnotationTool:
 
     # ----------------------------------------------------------------------- preview
 
+    def show_preview(self, shape: str, scale: float = 1.0) -> None:
+        """Turns the preview on for a library shape (name) at a scale."""
+        self._syncing = True
+        try:
+            self.shape_dropdown.value = shape
+            self.scale_slider.value = float(scale)
+            self.preview_box.value = True
+        finally:
+            self._syncing = False
+        self._user(self._preview_changed)
+
     def _preview_changed(self) -> None:
         self._preview_poses = None
         self._draw_preview(self.player.frame)

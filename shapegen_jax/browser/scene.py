@@ -30,6 +30,8 @@ ANCHOR_COLOR = (40, 200, 90)
 FINGER_COLOR = (60, 60, 60)
 # Points drawn per back-projected frame: enough to read the scene, few enough to send.
 MAX_SCENE_POINTS = 40_000
+# The initial camera aims this many box radii right of the box's centre (frame_view).
+PANEL_SHIFT = 0.35
 # Meshes drawn in the browser: the page's CPU WebGL redraws every face.
 DISPLAY_MAX_FACES, DISPLAY_CELLS = 30_000, 40
 
@@ -56,17 +58,21 @@ def url(server: viser.ViserServer) -> str:
 
 
 def frame_view(server: viser.ViserServer, lo, hi, direction=(-1.0, -0.45, 0.8),
-               fov_deg: float = 50.0) -> None:
+               fov_deg: float = 50.0, distance: float = 1.5) -> None:
     """The initial camera of every new page: looking at the box [lo, hi] (base frame)
-    from `direction` (from behind the robot and above by default), far enough back that
-    the box fits the view."""
+    from `direction` (from behind the robot and above by default), `distance` times
+    the box's radius over tan(fov / 2) away (1.5: the whole box fits the view)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
     direction = np.asarray(direction, float) / np.linalg.norm(direction)
     fov = np.deg2rad(fov_deg)
+    # The control panel covers the right of the page: aim right of the box's centre, so
+    # the box sits in the open part.
+    right = np.cross(-direction, [0.0, 0.0, 1.0])
+    centre = centre + PANEL_SHIFT * radius * right / max(np.linalg.norm(right), 1e-9)
     server.initial_camera.fov = fov
     server.initial_camera.look_at = centre
-    server.initial_camera.position = centre + direction * 1.5 * radius / np.tan(0.5 * fov)
+    server.initial_camera.position = centre + direction * distance * radius / np.tan(0.5 * fov)
 
 
 def set_pose(handle, transform: np.ndarray) -> None:

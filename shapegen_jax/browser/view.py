@@ -32,8 +32,8 @@ from shapegen_jax.generation.writer import rows_to_poses
 from shapegen_jax.policy.dataset import read_zarr
 
 NONE = "(none)"
-# The second episode stands this far (m) along +y from the first.
-SIDE_BY_SIDE_OFFSET = 0.7
+# The second episode stands beside the first along +y, its cloud's width plus this (m).
+SIDE_BY_SIDE_GAP = 0.1
 # Metadata fields the panel shows first, in this order (the rest follow).
 FIRST_FIELDS = ("source_demo", "shape", "scale", "plug_losses", "success", "reason", "layout",
                 "steps", "policy", "object", "frames")
@@ -171,16 +171,17 @@ class Viewer:
         self.second_meta = gui.add_html("")
         self.first.on_update(lambda _: self._episodes_changed())
         self.second.on_update(lambda _: self._episodes_changed())
-        self.panes = {"a": server.scene.add_frame("/a", show_axes=False),
-                      "b": server.scene.add_frame("/b", show_axes=False,
-                                                  position=(0.0, SIDE_BY_SIDE_OFFSET, 0.0))}
-        self._episodes_changed()
         src, e = self.chosen()[0]
         cloud = src.frame(e, 0)[0]
-        lo, hi = np.percentile(cloud, 5, axis=0), np.percentile(cloud, 95, axis=0)
+        lo, hi = np.percentile(cloud, 2, axis=0), np.percentile(cloud, 98, axis=0)
+        offset = float(hi[1] - lo[1]) + SIDE_BY_SIDE_GAP
+        self.panes = {"a": server.scene.add_frame("/a", show_axes=False),
+                      "b": server.scene.add_frame("/b", show_axes=False,
+                                                  position=(0.0, offset, 0.0))}
         # Room for the arm above the table, and for a second episode when there can be one.
-        beside = SIDE_BY_SIDE_OFFSET if len(labels) > 1 else 0.0
-        S.frame_view(server, lo, hi + [0.0, beside, 0.25])
+        S.frame_view(server, lo, hi + [0.0, offset if len(labels) > 1 else 0.0, 0.2],
+                     distance=1.1)
+        self._episodes_changed()
 
     def chosen(self) -> list[tuple[Episodes, int]]:
         """The episodes on show: the first, and the second when one is chosen."""
@@ -208,7 +209,17 @@ class Viewer:
         else:
             self.second_meta.content = ""
         self.panes["b"].visible = len(chosen) > 1
+        for pane, (src, e) in zip(("a", "b"), chosen):
+            self.server.scene.add_label(f"/{pane}/label", src.label(e),
+                                        position=self._label_position(src, e))
         self.player.show(min(self.player.frame, self.player.num_frames - 1))
+
+    @staticmethod
+    def _label_position(src: Episodes, episode: int) -> np.ndarray:
+        """Above the far edge of the episode's first cloud."""
+        cloud = src.frame(episode, 0)[0]
+        return np.array([np.percentile(cloud[:, 0], 98), np.median(cloud[:, 1]),
+                         np.percentile(cloud[:, 2], 98) + 0.1])
 
     def _draw(self, t: int) -> None:
         scene = self.server.scene

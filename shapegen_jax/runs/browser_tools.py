@@ -49,6 +49,9 @@ class AnnotateConfig(ServeConfig):
     task: str = "hang_mug"  # built-in demo's task when demo is "".
     annotation: str = ""  # file to open (if it exists) and save; "": <demo>/annotation.json.
     library: str = ""  # Shape Library folder for the alignment preview; "": no preview.
+    frame: int = 0  # the frame shown at the start.
+    preview_shape: str = ""  # a library shape previewed from the start (needs --library); "": none.
+    preview_scale: float = 1.0  # its scale (bounding-box diagonal relative to the demo object's).
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,9 +112,20 @@ def annotate_tool(config: AnnotateConfig, workspace: Workspace = Workspace(),
 
         preview = Preview(names=[r.name for r in library.records], category=library.category,
                           plug=plug)
+    if config.preview_shape and (preview is None or config.preview_shape not in preview.names):
+        known = ", ".join(preview.names) if preview else "none without --library"
+        raise ConfigError(f"preview_shape: '{config.preview_shape}' is not a library shape "
+                          f"({known})")
     annotation = Path(config.annotation) if config.annotation else None
-    return _on_server(config, lambda server: AnnotationTool(recording, server,
-                                                                  annotation, preview))
+
+    def build(server) -> AnnotationTool:
+        tool = AnnotationTool(recording, server, annotation, preview)
+        tool.player.show(config.frame)
+        if config.preview_shape:
+            tool.show_preview(config.preview_shape, config.preview_scale)
+        return tool
+
+    return _on_server(config, build)
 
 
 def annotate(config: AnnotateConfig, workspace: Workspace = Workspace(),
