@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import open3d as o3d
@@ -15,7 +16,7 @@ from PIL import Image
 import pytest
 
 from shapegen_jax.browser.annotate import (TARGET_GRIPPER, TARGET_POINTS, AnnotationTool,
-                                           grasp_frame)
+                                           Preview, grasp_frame)
 from shapegen_jax.browser.draft import AnnotationDraft
 from shapegen_jax.browser.headless import HeadlessBrowser, project
 from shapegen_jax.browser.scene import start_server
@@ -203,6 +204,42 @@ def test_tool_saves_a_valid_annotation_and_refuses_an_invalid_one(tool, demo_dir
     tool.draft.move_functional("mug", 1, 9)
     assert tool.save()
     assert [f.tstamp for f in load_demo(demo_dir).annotation.objects["mug"].functionals][1] == 9
+
+
+class IdentityMapper:
+    """A PointMapper whose one library shape is the demo's own mug, mapped onto itself."""
+
+    def __init__(self, mesh):
+        self.record = SimpleNamespace(mesh=mesh, name="itself")
+        self.library = SimpleNamespace(records=[self.record])
+
+    def map_points(self, points_a, j):
+        return np.asarray(points_a)[None].repeat(len(j), 0)
+
+
+def test_preview_of_the_object_itself_is_drawn_where_it_was_recorded(demo_dir):
+    recording = load_recording(demo_dir)
+    plugged = []
+    preview = Preview(names=["itself"], category="mug",
+                      plug=lambda name: plugged.append(name) or IdentityMapper(
+                          recording.objects[name].mesh))
+    server = start_server("127.0.0.1", 0)
+    try:
+        tool = AnnotationTool(recording, server, preview=preview)
+        tool.show_preview("itself", 1.0)
+        # Identity correspondence at scale 1: every alignment is the identity.
+        np.testing.assert_allclose(tool._preview_poses, recording.objects["mug"].poses,
+                                   atol=1e-5)
+        tool.player.show(5)
+        expected = recording.camera.T_c2b @ recording.objects["mug"].poses[5]
+        np.testing.assert_allclose(tool.preview_frame.position, expected[:3, 3], atol=1e-5)
+        tool.show_preview("itself", 1.2)     # a new scale is a new preview; no new plug
+        assert plugged == ["mug"]
+        tool.draft.set_mode("mug", 0, "ditto")   # an invalid draft has no preview
+        tool.show_preview("itself", 1.0)
+        assert "no preview" in tool.messages[-1] and not tool.preview_box.value
+    finally:
+        server.stop()
 
 
 # ------------------------------------------------------------------ in a real browser
