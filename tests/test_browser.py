@@ -18,7 +18,8 @@ import pytest
 from shapegen_jax.browser.annotate import (TARGET_GRIPPER, TARGET_POINTS, AnnotationTool,
                                            Preview, grasp_frame)
 from shapegen_jax.browser.draft import AnnotationDraft
-from shapegen_jax.browser.headless import HeadlessBrowser, project
+from shapegen_jax.browser import headless as headless_module
+from shapegen_jax.browser.headless import BrowserUnavailable, HeadlessBrowser, project
 from shapegen_jax.browser.scene import start_server
 from shapegen_jax.browser.view import Viewer, open_episodes
 from shapegen_jax.demo import load_demo, load_recording, write_annotation
@@ -28,6 +29,9 @@ from shapegen_jax.evaluation.closed_loop import write_rollouts
 from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.geometry import transforms as T
 from shapegen_jax.runs import make_demo
+from shapegen_jax.shapes import procedural
+from shapegen_jax.world import expert as E
+from shapegen_jax.world.recording import DEFAULT_SEEDS
 from shapegen_jax.runs.workspace import Workspace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,6 +112,19 @@ def wait_until(condition, timeout=20.0):
 # ------------------------------------------------------------------------------- draft
 
 
+@pytest.mark.parametrize("task", E.TASKS)
+def test_draft_round_trip_of_every_builtin_task_annotation(task):
+    """What the expert annotates for each task (pour_water: anchors on the static mug)
+    comes back from a draft unchanged."""
+    category = E.TASK_CATEGORY[task]
+    shape = procedural.make_shape(category, DEFAULT_SEEDS[category])
+    static = procedural.make_shape("mug", 1) if task == "pour_water" else None
+    episode = E.run_expert(task, shape, np.random.default_rng(0), static_mug=static,
+                           time_scale=0.15)
+    data = json.loads(json.dumps(E.annotation_for(episode)))
+    assert AnnotationDraft.from_json(data).to_json() == data
+
+
 def test_draft_round_trip_leaves_the_builtin_annotation_unchanged(demo_dir, tmp_path):
     path = demo_dir / "annotation.json"
     data = read_json(path)
@@ -154,9 +171,29 @@ def test_draft_keeps_entries_in_frame_order(demo_dir):
         draft.add_functional("mug", 3, "twist")
     with pytest.raises(DemoFormatError, match="no object 'kettle'"):
         draft.set_gripper_keypoint("kettle", [0, 0, 0])
+    draft.add_object("kettle", "kettle")          # a demo object the file did not list
+    draft.set_gripper_keypoint("kettle", [0, 0, 0.1])
+    assert draft.objects["kettle"].gripped
+    draft.undo(), draft.undo()
+    assert "kettle" not in draft.objects
+
+
+def test_a_file_that_is_not_the_schema_is_one_error_naming_the_object():
+    with pytest.raises(DemoFormatError, match=r"objects\.mug: cannot be opened .*KeyError"):
+        AnnotationDraft.from_json({"objects": {"mug": {"functionals": [{"tstamp": 0}]}}})
+    with pytest.raises(DemoFormatError, match=r"objects\.mug: cannot be opened .*3 finite"):
+        AnnotationDraft.from_json({"objects": {"mug": {"gripper_keypoint": [[0, 1, np.nan]]}}})
 
 
 # -------------------------------------------------------------------- annotation tool
+
+
+def test_a_missing_browser_is_one_clear_error(monkeypatch):
+    monkeypatch.setattr(headless_module.shutil, "which", lambda name: None)
+    monkeypatch.setattr(headless_module, "DRIVER_PATHS", ())
+    with pytest.raises(BrowserUnavailable, match="chromium and chromium-driver not found on "
+                       "PATH; run launch/setup.sh"):
+        HeadlessBrowser()
 
 
 def test_grasp_frame_is_the_first_closed_frame():

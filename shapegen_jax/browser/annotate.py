@@ -132,7 +132,7 @@ class AnnotationTool:
         height of the table top (the lowest object base in the first frame)."""
         rec = self.recording
         base_poses = {n: rec.camera.T_c2b @ o.poses[0] for n, o in rec.objects.items()}
-        corners = np.concatenate([T.apply(base_poses[n], o.mesh.bounds)
+        corners = np.concatenate([T.apply(base_poses[n], _corners(o.mesh))
                                   for n, o in rec.objects.items()])
         y = corners[:, 1].max() + MESH_ROW_GAP
         x = float(np.mean(corners[:, 0]))
@@ -150,8 +150,8 @@ class AnnotationTool:
         the gripper's path."""
         rec = self.recording
         corners = np.concatenate(
-            [T.apply(rec.camera.T_c2b @ o.poses[0], o.mesh.bounds) for o in rec.objects.values()]
-            + [T.apply(self._mesh_frames[n], o.mesh.bounds) for n, o in rec.objects.items()]
+            [T.apply(rec.camera.T_c2b @ o.poses[0], _corners(o.mesh)) for o in rec.objects.values()]
+            + [T.apply(self._mesh_frames[n], _corners(o.mesh)) for n, o in rec.objects.items()]
             + [rec.actions[:, :3, 3]])
         return corners.min(0), corners.max(0)
 
@@ -255,8 +255,7 @@ class AnnotationTool:
 
         self.object_dropdown.on_update(lambda _: self._user(self._sync_gui))
         self.entry_dropdown.on_update(lambda _: self._user(self._sync_gui))
-        self.gripped_box.on_update(lambda _: self._user(lambda: self.draft.set_gripped(
-            self.object_name, self.gripped_box.value)))
+        self.gripped_box.on_update(lambda _: self._user(self._set_gripped))
         self.mode_dropdown.on_update(lambda _: self._user(self._set_mode))
         self.anchor_dropdown.on_update(lambda _: self._user(self._set_anchor))
         clear.on_click(lambda _: self._user(lambda: self.draft.set_gripper_keypoint(
@@ -342,10 +341,15 @@ class AnnotationTool:
                                f'white-space:pre-wrap;word-break:break-word">'
                                f"{html.escape(message)}</div>")
 
-    def _ensure_object(self, name: str):
+    def _ensure_object(self, name: str) -> None:
+        """An object of the demo that the file did not annotate joins the annotation
+        on its first edit (an undoable step of its own)."""
         if name not in self.draft.objects:
-            raise ShapeGenError(f"{name} is not in the annotation")
-        return self.draft.objects[name]
+            self.draft.add_object(name, self.recording.objects[name].category)
+
+    def _set_gripped(self) -> None:
+        self._ensure_object(self.object_name)
+        self.draft.set_gripped(self.object_name, self.gripped_box.value)
 
     def add_entry(self) -> int:
         """A new entry of the selected object at the current frame, in the chosen mode."""
@@ -417,6 +421,7 @@ class AnnotationTool:
             self._syncing = True
             self.object_dropdown.value = name
             self._syncing = False
+            self._ensure_object(name)
             self.draft.set_gripper_keypoint(name, point)
             self.say(f"gripper keypoint of {name}: {np.round(point, 4).tolist()}")
         else:
@@ -538,6 +543,11 @@ class AnnotationTool:
         plan = plan_episode(demo, substitution)
         self.say(f"preview: {substitution.shape_name} at scale {substitution.scale:.2f}")
         return substitution, plan.poses
+
+
+def _corners(mesh: trimesh.Trimesh) -> np.ndarray:
+    """[8, 3] the corners of the mesh's axis-aligned bounding box."""
+    return trimesh.bounds.corners(mesh.bounds)
 
 
 def _caster(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:

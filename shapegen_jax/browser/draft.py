@@ -74,18 +74,23 @@ class EntryDraft:
 
 @dataclasses.dataclass
 class ObjectDraft:
-    """`objects.<name>` being edited (gripper_keypoint: [x, y, z] or None)."""
+    """`objects.<name>` being edited (gripper_keypoint: [x, y, z] or None). An object
+    without a keypoint writes "gripper_keypoint": null only if its file did
+    (`keypoint_listed`), so a round trip leaves the file as it was."""
 
     category: str
     gripped: bool
     gripper_keypoint: list | None = None
     functionals: list = dataclasses.field(default_factory=list)
+    keypoint_listed: bool = False
 
     def to_json(self) -> dict:
-        return {"category": self.category, "gripped": bool(self.gripped),
-                "gripper_keypoint": (None if self.gripper_keypoint is None
-                                     else [list(self.gripper_keypoint)]),
-                "functionals": [f.to_json() for f in self.functionals]}
+        out: dict[str, Any] = {"category": self.category, "gripped": bool(self.gripped)}
+        if self.gripper_keypoint is not None or self.keypoint_listed:
+            out["gripper_keypoint"] = (None if self.gripper_keypoint is None
+                                       else [list(self.gripper_keypoint)])
+        out["functionals"] = [f.to_json() for f in self.functionals]
+        return out
 
 
 def _point(value: Sequence[float]) -> list:
@@ -93,6 +98,28 @@ def _point(value: Sequence[float]) -> list:
     if len(point) != 3 or not np.all(np.isfinite(point)):
         raise DemoFormatError(f"a point must be 3 finite numbers, got {value!r}")
     return point
+
+
+def _object_draft(raw: dict) -> ObjectDraft:
+    """One `objects.<name>` entry of the file as an ObjectDraft."""
+    keypoint = raw.get("gripper_keypoint")
+    if keypoint is not None and len(keypoint) == 0:
+        keypoint = None
+    if keypoint is not None:
+        keypoint = _point(np.asarray(keypoint, dtype=np.float64).reshape(-1, 3)[0])
+    entries = []
+    for entry in raw.get("functionals", []):
+        keypoints = entry["keypoints"]
+        if keypoints == DITTO:
+            entries.append(EntryDraft(int(entry["tstamp"]), DITTO))
+            continue
+        anchor = entry.get("anchor") or {}
+        entries.append(EntryDraft(
+            int(entry["tstamp"]), str(keypoints["mode"]),
+            [_point(p) for p in keypoints.get("points", [])],
+            anchor.get("object"), [_point(p) for p in anchor.get("points", [])]))
+    return ObjectDraft(str(raw.get("category", "")), bool(raw.get("gripped", False)),
+                       keypoint, entries, keypoint_listed="gripper_keypoint" in raw)
 
 
 class AnnotationDraft:
@@ -116,24 +143,11 @@ class AnnotationDraft:
             raise DemoFormatError("annotation.json: objects: missing or not an object")
         objects = {}
         for name, raw in data["objects"].items():
-            keypoint = raw.get("gripper_keypoint")
-            if keypoint is not None and len(keypoint) == 0:
-                keypoint = None
-            if keypoint is not None:
-                keypoint = _point(np.asarray(keypoint, dtype=np.float64).reshape(-1, 3)[0])
-            entries = []
-            for entry in raw.get("functionals", []):
-                keypoints = entry.get("keypoints")
-                anchor = entry.get("anchor") or {}
-                if keypoints == DITTO:
-                    entries.append(EntryDraft(int(entry["tstamp"]), DITTO))
-                    continue
-                entries.append(EntryDraft(
-                    int(entry["tstamp"]), str(keypoints["mode"]),
-                    [_point(p) for p in keypoints.get("points", [])],
-                    anchor.get("object"), [_point(p) for p in anchor.get("points", [])]))
-            objects[name] = ObjectDraft(str(raw.get("category", "")),
-                                        bool(raw.get("gripped", False)), keypoint, entries)
+            try:
+                objects[name] = _object_draft(raw)
+            except (KeyError, TypeError, ValueError, AttributeError, IndexError) as error:
+                raise DemoFormatError(f"annotation.json: objects.{name}: cannot be opened "
+                                      f"for editing ({type(error).__name__}: {error})") from None
         return cls(objects, data.get("other_foreground_objects", []))
 
     @classmethod
@@ -176,6 +190,13 @@ class AnnotationDraft:
             raise DemoFormatError(f"annotation: objects.{name}.functionals[{index}]: no such "
                                   f"entry ({len(entries)} entries)")
         return entries[index]
+
+    def add_object(self, name: str, category: str) -> None:
+        """Starts annotating an object the file did not list (not gripped, no entries)."""
+        if name in self.objects:
+            raise DemoFormatError(f"annotation: objects.{name}: already annotated")
+        self._checkpoint()
+        self.objects[name] = ObjectDraft(category, False)
 
     def set_gripped(self, name: str, gripped: bool) -> None:
         self._object(name)
