@@ -24,11 +24,11 @@ from shapegen_jax.browser.scene import start_server
 from shapegen_jax.browser.view import Viewer, open_episodes
 from shapegen_jax.demo import load_demo, load_recording, write_annotation
 from shapegen_jax.demo.annotation import read_json
-from shapegen_jax.errors import DatasetError, DemoFormatError
+from shapegen_jax.errors import ConfigError, DatasetError, DemoFormatError
 from shapegen_jax.evaluation.closed_loop import write_rollouts
 from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.geometry import transforms as T
-from shapegen_jax.runs import make_demo
+from shapegen_jax.runs import browser_tools, make_demo
 from shapegen_jax.shapes import procedural
 from shapegen_jax.world import expert as E
 from shapegen_jax.world.recording import DEFAULT_SEEDS
@@ -50,26 +50,47 @@ def demo_dir(workspace, tmp_path):
     return Path(shutil.copytree(workspace.demo("hang_mug"), tmp_path / "hang_mug_0"))
 
 
+class Page:
+    """One headless browser with one server's page open, for the whole module: a page
+    load costs seconds of CPU WebGL, so each test gets the same page with the server's
+    GUI and scene emptied (`fresh`), and builds its tool on `server`."""
+
+    def __init__(self):
+        self.browser = HeadlessBrowser(width=900, height=640)
+        self.server = start_server("127.0.0.1", 0)
+        self.browser.open(self.server)
+        self.tools = []
+
+    def fresh(self, build):
+        for tool in self.tools:
+            tool.close()
+        self.server.gui.reset()
+        self.server.scene.reset()
+        self.tools = [build(self.server)]
+        return self.tools[0]
+
+    def close(self):
+        for tool in self.tools:
+            tool.close()
+        self.server.stop()
+        self.browser.close()
+
+
 @pytest.fixture(scope="module")
-def headless():
-    with HeadlessBrowser(width=900, height=640) as browser:
-        yield browser
-
-
-@pytest.fixture
-def browser(headless):
-    """The module's browser; its page is emptied after each test, so it does not keep
-    drawing (CPU WebGL) while other tests run."""
-    yield headless
-    headless.driver.get("about:blank")
+def page():
+    page = Page()
+    yield page
+    page.close()
 
 
 @pytest.fixture
 def tool(demo_dir):
     server = start_server("127.0.0.1", 0)
+    tool = AnnotationTool(load_recording(demo_dir), server)
     try:
-        yield AnnotationTool(load_recording(demo_dir), server)
+        yield tool
     finally:
+        tool.close()
         server.stop()
 
 
@@ -112,10 +133,11 @@ def wait_until(condition, timeout=20.0):
 # ------------------------------------------------------------------------------- draft
 
 
-@pytest.mark.parametrize("task", E.TASKS)
-def test_draft_round_trip_of_every_builtin_task_annotation(task):
-    """What the expert annotates for each task (pour_water: anchors on the static mug)
-    comes back from a draft unchanged."""
+def test_draft_round_trip_of_pour_waters_annotation():
+    """What the expert annotates for pour_water (two objects, an anchor on the static
+    mug, an object without a gripper keypoint) comes back from a draft unchanged
+    (hang_mug's: test_draft_round_trip_leaves_the_builtin_annotation_unchanged)."""
+    task = "pour_water"
     category = E.TASK_CATEGORY[task]
     shape = procedural.make_shape(category, DEFAULT_SEEDS[category])
     static = procedural.make_shape("mug", 1) if task == "pour_water" else None
@@ -282,8 +304,9 @@ def test_preview_of_the_object_itself_is_drawn_where_it_was_recorded(demo_dir):
 # ------------------------------------------------------------------ in a real browser
 
 
-def test_click_in_the_browser_records_the_vertex_under_the_pointer(tool, browser):
-    browser.open(tool.server)
+def test_click_in_the_browser_records_the_vertex_under_the_pointer(demo_dir, page):
+    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server))
+    browser = page.browser
     client = list(tool.server.get_clients().values())[-1]
     frame = tool._mesh_frames["mug"]
     centre = T.apply(frame, tool.recording.objects["mug"].mesh.bounds.mean(0)[None])[0]
@@ -303,29 +326,24 @@ def test_click_in_the_browser_records_the_vertex_under_the_pointer(tool, browser
     assert np.linalg.norm(recorded - vertex) < 0.002
 
 
-def test_save_through_the_page_writes_what_load_demo_reads(tool, browser, demo_dir):
-    browser.open(tool.server)
+def test_save_through_the_page_writes_what_load_demo_reads(demo_dir, page):
+    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server))
     tool.draft.move_functional("mug", 1, 10)
-    browser.click_button("Save")
-    assert browser.wait_for_text("saved ")
+    page.browser.click_button("Save")
+    assert page.browser.wait_for_text("saved ")
     demo = load_demo(demo_dir)
     assert [f.tstamp for f in demo.annotation.objects["mug"].functionals][1] == 10
 
 
-def test_invalid_save_shows_the_error_and_writes_nothing(demo_dir, browser):
+def test_invalid_save_shows_the_error_and_writes_nothing(demo_dir, page):
     (demo_dir / "annotation.json").unlink()
-    server = start_server("127.0.0.1", 0)
-    try:
-        tool = AnnotationTool(load_recording(demo_dir), server)
-        browser.open(server)
-        tool.draft.set_gripped("mug", True)   # gripped, but no gripper keypoint yet
-        browser.click_button("Save")
-        assert browser.wait_for_text("not saved")
-        assert "gripper_keypoint: missing, but the object is gripped" in browser.page_text()
-        assert not (demo_dir / "annotation.json").exists()
-        assert not list(demo_dir.glob(".*.tmp"))
-    finally:
-        server.stop()
+    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server))
+    tool.draft.set_gripped("mug", True)   # gripped, but no gripper keypoint yet
+    page.browser.click_button("Save")
+    assert page.browser.wait_for_text("not saved")
+    assert "gripper_keypoint: missing, but the object is gripped" in page.browser.page_text()
+    assert not (demo_dir / "annotation.json").exists()
+    assert not list(demo_dir.glob(".*.tmp"))
 
 
 # ---------------------------------------------------------------------------- viewer
@@ -344,25 +362,20 @@ def tiny_zarr(path, lengths=(4, 6)):
     return path, poses
 
 
-def test_viewer_plays_zarr_frames_and_shows_episode_metadata(tmp_path, browser):
+def test_viewer_plays_zarr_frames_and_shows_episode_metadata(tmp_path, page):
     path, last_poses = tiny_zarr(tmp_path / "tiny.zarr")
     episodes = open_episodes(path)
     assert [episodes.length(e) for e in range(2)] == [4, 6]
     cloud, pose, width = episodes.frame(1, 5)
     assert cloud.shape == (16, 3)
     assert np.allclose(pose, last_poses[5], atol=1e-5) and width == pytest.approx(0.01)
-    server = start_server("127.0.0.1", 0)
-    try:
-        viewer = Viewer([episodes], server)
-        labels = list(viewer.choices)
-        assert labels == ["tiny.zarr #0: mug_00000 x1.2", "tiny.zarr #1: mug_00001 x1.2"]
-        viewer.select(labels[0], labels[1])
-        assert viewer.player.num_frames == 6   # the longer of the two
-        browser.open(server)
-        assert browser.wait_for_text("mug_00001")
-        assert "plug_losses" in browser.page_text()
-    finally:
-        server.stop()
+    viewer = page.fresh(lambda server: Viewer([episodes], server))
+    labels = list(viewer.choices)
+    assert labels == ["tiny.zarr #0: mug_00000 x1.2", "tiny.zarr #1: mug_00001 x1.2"]
+    viewer.select(labels[0], labels[1])
+    assert viewer.player.num_frames == 6   # the longer of the two
+    assert page.browser.wait_for_text("mug_00001")
+    assert "plug_losses" in page.browser.page_text()
 
 
 def test_viewer_labels_rollouts_with_their_verdicts(tmp_path):
@@ -397,21 +410,29 @@ def screenshot_has_a_scene(path: Path) -> bool:
     return image.shape[0] > 100 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
 
 
-@pytest.mark.parametrize("script", ["annotate.py", "view.py"])
-def test_scripts_write_a_screenshot_of_their_page(script, workspace, tmp_path):
-    demo = workspace.demo("hang_mug")
-    out = tmp_path / "page.png"
-    args = (["--demo", str(demo)] if script == "annotate.py" else [str(demo)])
-    result = subprocess.run([sys.executable, str(ROOT / "experiments" / script), *args,
-                             "--port", "0", "--screenshot", str(out)],
+def test_view_script_writes_a_screenshot_of_its_page(workspace, tmp_path):
+    """The real entry script, PATH as its argument: the page draws in headless Chromium."""
+    out = tmp_path / "view.png"
+    result = subprocess.run([sys.executable, str(ROOT / "experiments" / "view.py"),
+                             str(workspace.demo("hang_mug")), "--port", "0",
+                             "--screenshot", str(out)],
                             capture_output=True, text=True, timeout=180)
     assert result.returncode == 0, result.stderr[-2000:]
     assert screenshot_has_a_scene(out)
 
 
-def test_view_script_bad_path_is_one_line(tmp_path):
-    result = subprocess.run([sys.executable, str(ROOT / "experiments" / "view.py"),
-                             str(tmp_path / "missing"), "--port", "0"],
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 1
-    assert result.stderr.strip().splitlines()[-1].startswith("DatasetError: ")
+def test_annotate_run_refuses_a_preview_shape_without_a_library(workspace):
+    config = browser_tools.AnnotateConfig(demo=str(workspace.demo("hang_mug")), port=0,
+                                          preview_shape="mug_00003")
+    with pytest.raises(ConfigError, match="preview_shape: 'mug_00003' is not a library "
+                       "shape \\(none without --library\\)"):
+        browser_tools.annotate_tool(config, workspace, progress=False)
+
+
+def test_view_run_bad_inputs_are_one_clear_error(tmp_path):
+    with pytest.raises(DatasetError, match="neither a zarr"):
+        browser_tools.viewer(browser_tools.ViewConfig(path=str(tmp_path), port=0))
+    with pytest.raises(ConfigError, match="path: give a zarr or a demo folder"):
+        browser_tools.viewer(browser_tools.ViewConfig(port=0))
+    with pytest.raises(ConfigError, match="rollouts: .*no rollouts zarr"):
+        browser_tools.viewer(browser_tools.ViewConfig(rollouts=str(tmp_path), port=0))

@@ -125,6 +125,10 @@ class AnnotationTool:
         self.player.show(0)
         self._sync_gui()
 
+    def close(self) -> None:
+        """Stops the playback thread (the server is the caller's)."""
+        self.player.close()
+
     # -------------------------------------------------------------------- the scene
 
     def _lay_out_meshes(self) -> dict[str, np.ndarray]:

@@ -183,6 +183,10 @@ class Viewer:
                      distance=1.1)
         self._episodes_changed()
 
+    def close(self) -> None:
+        """Stops the playback thread (the server is the caller's)."""
+        self.player.close()
+
     def chosen(self) -> list[tuple[Episodes, int]]:
         """The episodes on show: the first, and the second when one is chosen."""
         out = [self.choices[self.first.value]]

@@ -26,7 +26,7 @@ from shapegen_jax.runs import inputs
 from shapegen_jax.runs.workspace import Workspace
 
 # Seconds the page is given to draw after connecting, before a screenshot.
-SCREENSHOT_SETTLE = 3.0
+SCREENSHOT_SETTLE = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
