@@ -61,12 +61,15 @@ class Page:
         self.browser.open(self.server)
         self.tools = []
 
-    def fresh(self, build):
+    def fresh(self, build, heading: str):
+        """build(server) on the emptied page, once the page shows `heading` (text of
+        this test's GUI only, such as its demo folder)."""
         for tool in self.tools:
             tool.close()
         self.server.gui.reset()
         self.server.scene.reset()
         self.tools = [build(self.server)]
+        assert self.browser.wait_for_text(heading), f"the page never showed {heading!r}"
         return self.tools[0]
 
     def close(self):
@@ -305,7 +308,8 @@ def test_preview_of_the_object_itself_is_drawn_where_it_was_recorded(demo_dir):
 
 
 def test_click_in_the_browser_records_the_vertex_under_the_pointer(demo_dir, page):
-    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server))
+    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server),
+                      heading=str(demo_dir))
     browser = page.browser
     client = list(tool.server.get_clients().values())[-1]
     frame = tool._mesh_frames["mug"]
@@ -327,7 +331,8 @@ def test_click_in_the_browser_records_the_vertex_under_the_pointer(demo_dir, pag
 
 
 def test_save_through_the_page_writes_what_load_demo_reads(demo_dir, page):
-    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server))
+    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server),
+                      heading=str(demo_dir))
     tool.draft.move_functional("mug", 1, 10)
     page.browser.click_button("Save")
     assert page.browser.wait_for_text("saved ")
@@ -337,7 +342,8 @@ def test_save_through_the_page_writes_what_load_demo_reads(demo_dir, page):
 
 def test_invalid_save_shows_the_error_and_writes_nothing(demo_dir, page):
     (demo_dir / "annotation.json").unlink()
-    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server))
+    tool = page.fresh(lambda server: AnnotationTool(load_recording(demo_dir), server),
+                      heading=str(demo_dir))
     tool.draft.set_gripped("mug", True)   # gripped, but no gripper keypoint yet
     page.browser.click_button("Save")
     assert page.browser.wait_for_text("not saved")
@@ -369,7 +375,7 @@ def test_viewer_plays_zarr_frames_and_shows_episode_metadata(tmp_path, page):
     cloud, pose, width = episodes.frame(1, 5)
     assert cloud.shape == (16, 3)
     assert np.allclose(pose, last_poses[5], atol=1e-5) and width == pytest.approx(0.01)
-    viewer = page.fresh(lambda server: Viewer([episodes], server))
+    viewer = page.fresh(lambda server: Viewer([episodes], server), heading=str(path))
     labels = list(viewer.choices)
     assert labels == ["tiny.zarr #0: mug_00000 x1.2", "tiny.zarr #1: mug_00001 x1.2"]
     viewer.select(labels[0], labels[1])

@@ -128,13 +128,22 @@ class HeadlessBrowser:
             self._canvas(), int(round(x - width / 2)), int(round(y - height / 2))
         ).click().perform()
 
-    def click_button(self, text: str) -> None:
-        """Clicks the GUI button whose label is `text`."""
-        for button in self.driver.find_elements(By.TAG_NAME, "button"):
-            if button.text.strip() == text:
-                button.click()
-                return
-        raise BrowserUnavailable(f"no button labelled {text!r} on the page")
+    def click_button(self, text: str, timeout: float = 20.0) -> None:
+        """Clicks the GUI button whose label is `text`, waiting for it to appear (the
+        server sends GUI elements after the page asks for them)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for button in self.driver.find_elements(By.TAG_NAME, "button"):
+                try:
+                    if button.text.strip() == text:
+                        button.click()
+                        return
+                except WebDriverException:   # re-rendered while we looked: look again
+                    break
+            if time.monotonic() > deadline:
+                raise BrowserUnavailable(f"no button labelled {text!r} on the page after "
+                                         f"{timeout:.0f} s")
+            time.sleep(0.1)
 
     def page_text(self) -> str:
         """Everything the page shows as text (GUI labels, messages)."""
