@@ -253,6 +253,17 @@ def test_tool_entry_points_go_to_the_selected_entry(tool):
     top = T.apply(frame, mesh.vertices[int(np.argmax(mesh.vertices[:, 2]))][None])[0]
     tool.click("mug", top + [0, 0, 0.3], [0, 0, -1])
     assert len(tool.draft.objects["mug"].functionals[index].points) == 1
+    # An earlier entry stays selected while its label (point count) changes.
+    tool.entry_dropdown.value = tool.draft.labels("mug")[0]
+    for _ in range(2):
+        tool.click("mug", top + [0, 0, 0.3], [0, 0, -1])
+        tool._sync_gui()
+    assert len(tool.draft.objects["mug"].functionals[0].points) == 3
+    assert tool.entry_index == 0
+    # A cleared gripper keypoint's marker is redrawn empty.
+    tool.draft.set_gripper_keypoint("mug", None)
+    assert tool._keypoint_sets("mug")["gripper"][0].shape == (0, 3)
+    tool._draw_keypoints()
 
 
 def test_tool_saves_a_valid_annotation_and_refuses_an_invalid_one(tool, demo_dir):

@@ -183,27 +183,26 @@ class AnnotationTool:
         return T.apply(self.recording.objects[name].file_to_canonical, points)
 
     def _keypoint_sets(self, name: str) -> dict[str, tuple[np.ndarray, tuple, float]]:
-        """What to mark on object `name` (canonical points): kind -> (points, colour,
-        size). The selected entry's points are large, the other entries' small."""
+        """What to mark on object `name` (canonical points [N, 3], N may be 0): kind ->
+        (points, colour, size). Every kind is always returned, so a cleared keypoint's
+        marker is redrawn empty. The selected entry's points are large, the others small."""
         obj = self.draft.objects.get(name)
-        out = {}
-        if obj is not None and obj.gripper_keypoint is not None:
-            out["gripper"] = (self._canonical(name, obj.gripper_keypoint),
-                              S.GRIPPER_KEYPOINT_COLOR, 0.008)
         selected_name, selected = self.object_name, self.entry_index
+        entry = (self.draft.objects[selected_name].functionals[selected]
+                 if selected is not None else None)
+        gripper, others, mine, anchor = [], [], [], []
         if obj is not None:
+            gripper = [] if obj.gripper_keypoint is None else [obj.gripper_keypoint]
             others = [p for i, e in enumerate(obj.functionals) if e.mode != DITTO
                       for p in e.points if not (name == selected_name and i == selected)]
-            out["entries"] = (self._canonical(name, others), (240, 150, 150), 0.005)
-        if selected is not None and name == selected_name:
-            entry = self.draft.objects[name].functionals[selected]
-            out["selected"] = (self._canonical(name, entry.points), S.KEYPOINT_COLOR, 0.009)
-        if selected is not None:
-            entry = self.draft.objects[selected_name].functionals[selected]
-            if entry.anchor_object == name:
-                out["anchor"] = (self._canonical(name, entry.anchor_points), S.ANCHOR_COLOR,
-                                 0.009)
-        return out
+        if entry is not None and name == selected_name:
+            mine = entry.points
+        if entry is not None and entry.anchor_object == name:
+            anchor = entry.anchor_points
+        return {"gripper": (self._canonical(name, gripper), S.GRIPPER_KEYPOINT_COLOR, 0.008),
+                "entries": (self._canonical(name, others), (240, 150, 150), 0.005),
+                "selected": (self._canonical(name, mine), S.KEYPOINT_COLOR, 0.009),
+                "anchor": (self._canonical(name, anchor), S.ANCHOR_COLOR, 0.009)}
 
     def _draw_keypoints(self) -> None:
         scene = self.server.scene
@@ -288,9 +287,14 @@ class AnnotationTool:
 
     @property
     def entry_index(self) -> int | None:
-        labels = self.draft.labels(self.object_name) if self.object_name in self.draft.objects else []
-        value = self.entry_dropdown.value
-        return labels.index(value) if value in labels else None
+        """The selected entry of the selected object. Read from the label's "#<i> "
+        prefix: the rest of a label (point counts) changes with every click."""
+        obj = self.draft.objects.get(self.object_name)
+        value = str(self.entry_dropdown.value)
+        if obj is None or not value.startswith("#"):
+            return None
+        index = int(value[1:].split(" ", 1)[0])
+        return index if index < len(obj.functionals) else None
 
     def _user(self, action) -> None:
         """Runs a GUI action (not while the tool itself is setting GUI values), then
