@@ -126,7 +126,7 @@ def open_episodes(path: str | Path) -> Episodes:
     raise DatasetError(f"{path}: neither a zarr (no .zgroup) nor a demo folder (no {META_FILE})")
 
 
-def metadata_markdown(meta: dict) -> str:
+def metadata_html(meta: dict) -> str:
     """An episode's metadata as an HTML table, the FIRST_FIELDS first; long arrays
     (alignment matrices) are summarised by their shape."""
     keys = [k for k in FIRST_FIELDS if k in meta] + [k for k in meta if k not in FIRST_FIELDS]
@@ -157,8 +157,13 @@ class Viewer:
     def __init__(self, sources: Sequence[Episodes], server):
         self.sources = list(sources)
         self.server = server
-        self.choices = {src.label(e): (src, e) for src in self.sources
-                        for e in range(src.num_episodes)}
+        self.choices: dict[str, tuple[Episodes, int]] = {}
+        for src in self.sources:
+            for e in range(src.num_episodes):
+                label = src.label(e)
+                if label in self.choices:   # two PATHs of one name, in different folders
+                    label = f"{label} ({src.path.parent})"
+                self.choices[label] = (src, e)
         labels = list(self.choices)
         gui = server.gui
         gui.configure_theme(control_width="large")
@@ -204,11 +209,11 @@ class Viewer:
         chosen = self.chosen()
         self.player.set_num_frames(max(src.length(e) for src, e in chosen))
         src, e = chosen[0]
-        self.first_meta.content = metadata_markdown(src.metadata[e] if e < len(src.metadata)
+        self.first_meta.content = metadata_html(src.metadata[e] if e < len(src.metadata)
                                                     else {})
         if len(chosen) > 1:
             src, e = chosen[1]
-            self.second_meta.content = metadata_markdown(
+            self.second_meta.content = metadata_html(
                 src.metadata[e] if e < len(src.metadata) else {})
         else:
             self.second_meta.content = ""
@@ -238,4 +243,4 @@ class Viewer:
         self.frame_text.value = "  \n".join(widths)
 
 
-__all__ = ["Episodes", "Viewer", "metadata_markdown", "open_demo", "open_episodes", "open_zarr"]
+__all__ = ["Episodes", "Viewer", "metadata_html", "open_demo", "open_episodes", "open_zarr"]
