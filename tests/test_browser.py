@@ -20,7 +20,7 @@ from shapegen_jax.browser.annotate import (TARGET_GRIPPER, TARGET_POINTS, Annota
 from shapegen_jax.browser.draft import AnnotationDraft
 from shapegen_jax.browser import headless as headless_module
 from shapegen_jax.browser.headless import BrowserUnavailable, HeadlessBrowser, project
-from shapegen_jax.browser.scene import start_server
+from shapegen_jax.browser.scene import depth_cloud, start_server
 from shapegen_jax.browser.view import Viewer, open_episodes
 from shapegen_jax.demo import load_demo, load_recording, write_annotation
 from shapegen_jax.demo.annotation import read_json
@@ -191,7 +191,8 @@ def test_draft_keeps_entries_in_frame_order(demo_dir):
     tstamps = [e.tstamp for e in draft.objects["mug"].functionals]
     index = draft.add_functional("mug", tstamps[1] + 1)
     assert index == 2
-    assert [e.tstamp for e in draft.objects["mug"].functionals] == sorted(tstamps + [tstamps[1] + 1])
+    assert ([e.tstamp for e in draft.objects["mug"].functionals]
+            == sorted(tstamps + [tstamps[1] + 1]))
     with pytest.raises(DemoFormatError, match="mode 'twist' unknown"):
         draft.add_functional("mug", 3, "twist")
     with pytest.raises(DemoFormatError, match="no object 'kettle'"):
@@ -219,6 +220,22 @@ def test_a_missing_browser_is_one_clear_error(monkeypatch):
     with pytest.raises(BrowserUnavailable, match="chromium and chromium-driver not found on "
                        "PATH; run launch/setup.sh"):
         HeadlessBrowser()
+
+
+def test_depth_cloud_back_projects_through_the_intrinsics_into_the_base_frame():
+    K = np.array([[50.0, 0, 16], [0, 50.0, 12], [0, 0, 1]])
+    depth = np.full((24, 32), 0.5)
+    depth[0, 0] = 0.0                                     # no reading: dropped
+    camera_to_base = T.pose(T.rot_z(0.3), [0.1, -0.2, 0.7])
+    points, colors = depth_cloud(depth, K, camera_to_base, max_points=10_000)
+    assert points.shape == (24 * 32 - 1, 3) and colors.dtype == np.uint8
+    camera = T.apply(T.invert(camera_to_base), points)
+    np.testing.assert_allclose(camera[:, 2], 0.5, atol=1e-6)
+    # Pixel (u, v) = (31, 23), the last one, lies at ((u - cx) z / fx, (v - cy) z / fy).
+    np.testing.assert_allclose(camera[-1], [15 * 0.5 / 50, 11 * 0.5 / 50, 0.5], atol=1e-6)
+    box = (np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 0.0]))
+    assert len(depth_cloud(depth, K, camera_to_base, box=box)[0]) == 0   # all above z = 0
+    assert len(depth_cloud(depth, K, camera_to_base, max_points=100)[0]) <= 100
 
 
 def test_grasp_frame_is_the_first_closed_frame():

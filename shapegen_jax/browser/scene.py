@@ -77,9 +77,8 @@ def frame_view(server: viser.ViserServer, lo, hi, direction=(-1.0, -0.45, 0.8),
 
 def set_pose(handle, transform: np.ndarray) -> None:
     """Places a scene node at a rigid transform [4, 4] (node frame -> world)."""
-    transform = np.asarray(transform, np.float64)
-    handle.position = transform[:3, 3]
-    handle.wxyz = T.matrix_to_quaternion(transform[:3, :3])
+    for key, value in pose_kwargs(transform).items():
+        setattr(handle, key, value)
 
 
 def pose_kwargs(transform: np.ndarray) -> dict:
@@ -95,7 +94,8 @@ def depth_cloud(depth: np.ndarray, intrinsics: np.ndarray, camera_to_base: np.nd
     """A depth image [H, W] (m, 0 = no reading) back-projected into the base frame.
 
     Returns points [N, 3] float32 and colours [N, 3] uint8 (the RGB image's where given,
-    else by height), N <= max_points (every k-th pixel), only those inside `box` (lo, hi [3], base frame) when given.
+    else by height), N <= max_points (every k-th pixel), only those inside `box`
+    (lo, hi [3], base frame) when given.
     """
     height, width = depth.shape
     rays = pixel_rays(intrinsics, width, height)

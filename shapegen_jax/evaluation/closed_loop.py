@@ -138,10 +138,10 @@ def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_point
                     shape_names: Sequence, layout_names: Sequence, key: jax.Array,
                     depth_noise: float = 0.0) -> tuple[dict, list]:
     """One policy on a table cell (rollout_cases' shape-major cases): (its entry, what
-    each rollout observed: PolicyController.observed). The entry has success and total, per_instance and
-    per_layout successes, failure reasons, every rollout's verdict, rollouts per
-    second and the median inference ms per chunk (the first call, which compiles,
-    left out)."""
+    each rollout observed: PolicyController.observed). The entry has success and
+    total, per_instance and per_layout successes, failure reasons, every rollout's
+    verdict, rollouts per second and the median inference ms per chunk (the first
+    call, which compiles, left out)."""
     generation = GenerationConfig(num_points=int(stored_points))
     controller = PolicyController(policy, observation, generation, views, key, depth_noise)
     began = time.perf_counter()
