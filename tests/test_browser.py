@@ -28,6 +28,7 @@ from shapegen_jax.errors import ConfigError, DatasetError, DemoFormatError
 from shapegen_jax.evaluation.closed_loop import write_rollouts
 from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.geometry import transforms as T
+from shapegen_jax.geometry.raycast import raycasting_scene
 from shapegen_jax.runs import browser_tools, make_demo
 from shapegen_jax.shapes import procedural
 from shapegen_jax.world import expert as E
@@ -110,9 +111,7 @@ def visible_vertex(tool, name, camera, size):
     distance = np.linalg.norm(rays, axis=1)
     rays /= distance[:, None]
     to_mesh = T.invert(frame)
-    caster = o3d.t.geometry.RaycastingScene()
-    caster.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                         o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    caster = raycasting_scene(mesh.vertices, mesh.faces)
     local = np.concatenate([T.apply(to_mesh, np.repeat(position[None], len(rays), 0)),
                             rays @ to_mesh[:3, :3].T], 1).astype(np.float32)
     hit = caster.cast_rays(o3d.core.Tensor(local))["t_hit"].numpy()

@@ -49,6 +49,7 @@ from shapegen_jax.errors import ShapeGenError
 from shapegen_jax.generation.planning import plan_episode
 from shapegen_jax.generation.substitution import PointMapper, substitutions
 from shapegen_jax.geometry import transforms as T
+from shapegen_jax.geometry.raycast import raycasting_scene
 
 # What a click on a mesh places.
 TARGET_GRIPPER, TARGET_POINTS, TARGET_ANCHOR = "gripper keypoint", "entry points", "anchor points"
@@ -111,7 +112,8 @@ class AnnotationTool:
                                                 for n, o in recording.objects.items()})
         self.names = list(recording.objects)
         self.grasp = grasp_frame(recording.gripper)
-        self._casters = {name: _caster(obj.mesh) for name, obj in recording.objects.items()}
+        self._casters = {name: raycasting_scene(obj.mesh.vertices, obj.mesh.faces)
+                         for name, obj in recording.objects.items()}
         self._mesh_frames = self._lay_out_meshes()
         lo, hi = self._view_box()
         S.frame_view(server, lo, hi)
@@ -120,6 +122,7 @@ class AnnotationTool:
         self._syncing = False   # GUI values being set by the tool, not by the user
         self._lock = threading.RLock()
         self.messages: list[str] = []
+        self._warning: str | None = None   # the gripper keypoint warning last shown
         self._build_gui()
         self._draw_meshes()
         self.player.show(0)
@@ -469,8 +472,11 @@ class AnnotationTool:
                 warning = (f"warning: {name}'s gripper keypoint is {100 * distance:.1f} cm "
                            f"from the fingers at grasp time (frame {t}); it should be "
                            "where the fingers hold the object")
-                self.say(warning, error=True)
+                if warning != self._warning:   # once per new warning, not on every edit
+                    self.say(warning, error=True)
+                self._warning = warning
                 return warning
+        self._warning = None
         return None
 
     # ------------------------------------------------------------------------ saving
@@ -556,13 +562,6 @@ class AnnotationTool:
 def _corners(mesh: trimesh.Trimesh) -> np.ndarray:
     """[8, 3] the corners of the mesh's axis-aligned bounding box."""
     return trimesh.bounds.corners(mesh.bounds)
-
-
-def _caster(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
-    caster = o3d.t.geometry.RaycastingScene()
-    caster.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                         o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-    return caster
 
 
 __all__ = ["AnnotationTool", "GRIPPER_KEYPOINT_WARNING", "Preview", "TARGETS", "grasp_frame"]

@@ -28,7 +28,7 @@ from shapegen_jax.errors import DatasetError
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import cropped_clouds
-from shapegen_jax.generation.writer import rows_to_poses
+from shapegen_jax.generation.writer import pose_rows, rows_to_poses
 from shapegen_jax.policy.dataset import read_zarr
 
 NONE = "(none)"
@@ -100,9 +100,7 @@ def open_demo(path: str | Path) -> Episodes:
     The annotation is not needed (the viewer also opens demos not yet annotated)."""
     recording = load_recording(path)
     config = GenerationConfig()
-    poses = np.asarray(recording.actions)
-    states = np.concatenate([poses[:, :3, 3], poses[:, :3, 0], poses[:, :3, 1],
-                             recording.gripper[:, None]], 1)
+    states = pose_rows(np.asarray(recording.actions), recording.gripper)
 
     def cloud(t: int) -> np.ndarray:   # as generation/source.py stores a source frame
         points = cropped_clouds(recording.depth(t)[None], recording, config)[0]
@@ -174,8 +172,9 @@ class Viewer:
         self.first_meta = gui.add_html("")
         self.second = gui.add_dropdown("Beside it", [NONE] + labels)
         self.second_meta = gui.add_html("")
-        self.first.on_update(lambda _: self._episodes_changed())
-        self.second.on_update(lambda _: self._episodes_changed())
+        self._selecting = False   # select() sets both selectors, then draws once
+        self.first.on_update(lambda _: self._selecting or self._episodes_changed())
+        self.second.on_update(lambda _: self._selecting or self._episodes_changed())
         src, e = self.chosen()[0]
         cloud = src.frame(e, 0)[0]
         lo, hi = np.percentile(cloud, 2, axis=0), np.percentile(cloud, 98, axis=0)
@@ -200,9 +199,13 @@ class Viewer:
         return out
 
     def select(self, first: str, second: str = NONE) -> None:
-        """Chooses the episodes by label (what the selectors do)."""
-        self.first.value = first
-        self.second.value = second
+        """Chooses the episodes by label (what the selectors do), drawing once."""
+        self._selecting = True
+        try:
+            self.first.value = first
+            self.second.value = second
+        finally:
+            self._selecting = False
         self._episodes_changed()
 
     def _episodes_changed(self) -> None:

@@ -21,6 +21,14 @@ def pixel_rays(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).astype(np.float32)
 
 
+def raycasting_scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
+    """An open3d ray-casting scene of one mesh (vertices [V, 3], faces [F, 3])."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    return scene
+
+
 class ObjectRenderer:
     """Ray-casts one mesh (in its own canonical frame) into the camera at any pose.
 
@@ -41,9 +49,7 @@ class ObjectRenderer:
             legacy = legacy.simplify_quadric_decimation(int(max_faces))
             vertices, faces = np.asarray(legacy.vertices), np.asarray(legacy.triangles)
         self.num_faces = len(faces)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                                 o3d.core.Tensor(faces.astype(np.uint32)))
+        self.scene = raycasting_scene(vertices, faces)
         lo, hi = vertices.min(0), vertices.max(0)
         self.corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                                  for z in (lo[2], hi[2])])  # [8, 3]
