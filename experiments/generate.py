@@ -14,7 +14,7 @@ Writes the zarr to --out and metrics.json, config.json, generated.png/.gif to --
 
 from shapegen_jax.runs import generate
 from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
-from shapegen_jax.utils import cli
+from shapegen_jax.utils import cli, distributed
 
 define_run_flags(generate.GenerateConfig)
 
@@ -22,7 +22,12 @@ define_run_flags(generate.GenerateConfig)
 def main(argv):
     del argv
     config, workspace = run_from_flags(generate.GenerateConfig, generate.QUICK)
-    metrics = generate.run(config, workspace)
+    process_group = distributed.group()
+    metrics = generate.run(config, workspace, process_group=process_group)
+    if not process_group.is_primary:
+        print(f"process {process_group.process_id}: {len(metrics['episodes'])} episodes "
+              f"generated in {metrics['seconds_generate']:.1f} s; process 0 merged them")
+        return
     print(f"{metrics['episodes']} episodes, {metrics['frames']} frames of "
           f"{metrics['num_points']} points from {metrics['demo']} ({metrics['object']}) -> "
           f"{metrics['zarr']}; {metrics['fps']:.1f} frames/s "

@@ -44,3 +44,8 @@ class DatasetError(ShapeGenError, ValueError):
     """A policy dataset (a DP3/ManiFlow zarr) or a policy checkpoint cannot be used:
     missing keys, lengths that disagree with meta/episode_ends, NaN, a state or action
     width the policy was not trained on, or a checkpoint of another config."""
+
+
+class DistributedError(ShapeGenError, RuntimeError):
+    """A multi-process run cannot go on: contradictory process flags, a coordinator that
+    cannot be reached, or a peer process that failed or stopped answering."""

@@ -28,11 +28,12 @@ def plug_losses(plugged: PointMapper) -> dict | None:
 
 
 def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
-                     config: GenerationConfig, length: int, losses: dict | None = None) -> dict:
+                     config: GenerationConfig, length: int, losses: dict | None = None,
+                     ordinal: int | None = None) -> dict:
     functionals = demo.annotation.objects[substitution.object_name].functionals
     anchor = substitution.anchor
     return {
-        "source_demo": str(demo.root), "object": substitution.object_name,
+        "source_demo": str(demo.root), "episode": ordinal, "object": substitution.object_name,
         "shape": substitution.shape_name, "scale": substitution.scale,
         "scale_factor": substitution.scale_factor, "frames": length,
         "nofwa": config.nofwa, "nogac": config.nogac,
@@ -54,20 +55,25 @@ def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
 def generate_episodes(demo, plugged: PointMapper, object_name: str, indices: Sequence[int],
                       scales: Sequence[float], writer: EpisodeWriter, config: GenerationConfig,
                       frames: SourceFrames | None = None, progress: bool = True,
-                      anchor: AnchorSource | None = None) -> dict:
-    """Steps 1-5 for every (shape, scale). Returns timings and per-episode summaries."""
+                      anchor: AnchorSource | None = None,
+                      episodes: Sequence[int] | None = None) -> dict:
+    """Steps 1-5 for every (shape, scale), shapes outer, or for the ordinals `episodes`
+    of that order only (None: all; `substitutions`). Each episode's metadata carries its
+    ordinal ("episode"). Returns timings and per-episode summaries."""
     pool = sampling.SamplerPool(config.workers)
     try:
         return _generate_episodes(demo, plugged, object_name, indices, scales, writer, config,
-                                  frames, progress, pool, anchor)
+                                  frames, progress, pool, anchor, episodes)
     finally:
         pool.close()
 
 
 def _generate_episodes(demo, plugged, object_name, indices, scales, writer, config, frames,
-                       progress, pool, anchor) -> dict:
+                       progress, pool, anchor, selected) -> dict:
     timings: dict = {}
-    subs = substitutions(demo, plugged, object_name, indices, scales, anchor, timings)
+    ordinals = list(range(len(indices) * len(scales))) if selected is None else sorted(selected)
+    subs = substitutions(demo, plugged, object_name, indices, scales, anchor, timings,
+                         episodes=set(ordinals))
     began = time.perf_counter()
     removed = [object_name] + ([anchor.object_name] if anchor is not None else [])
     frames = frames or SourceFrames(demo, removed, config.max_frames)
@@ -86,7 +92,7 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
 
     episodes = []
     start = time.perf_counter()
-    for sub in subs:
+    for ordinal, sub in zip(ordinals, subs):
         plan = plan_episode(demo, sub, config.nofwa, config.nogac)
         t_plan = time.perf_counter()
         objects = [(renderer_of(mesh), poses) for mesh, poses in plan.objects(sub)]
@@ -98,10 +104,10 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
         length = frames.length
         writer.add_episode(points, plan.actions[:length], demo.gripper[:length],
                            episode_metadata(demo, sub, plan, config, length,
-                                            plug_losses(plugged)))
+                                            plug_losses(plugged), ordinal))
         timings["write"] = timings.get("write", 0.0) + time.perf_counter() - t_write
         renderers.pop(id(sub.mesh), None)
-        episodes.append({"shape": sub.shape_name, "scale": sub.scale,
+        episodes.append({"episode": ordinal, "shape": sub.shape_name, "scale": sub.scale,
                          "anchor_shape": sub.anchor.shape_name if sub.anchor else None,
                          "seconds": time.perf_counter() - start, "frames": length,
                          "max_gripper_offset_m": float(np.linalg.norm(plan.offsets,
@@ -109,7 +115,7 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
         if progress:
             extra = (f" (anchor {sub.anchor.shape_name} x{sub.anchor.scale:g})"
                      if sub.anchor else "")
-            print(f"  [{len(episodes)}/{len(indices) * len(scales)}] {sub.shape_name} "
+            print(f"  [{len(episodes)}/{len(ordinals)}] {sub.shape_name} "
                   f"x{sub.scale:g}{extra}: {length} frames in {episodes[-1]['seconds']:.1f} s")
         start = time.perf_counter()
     return {"timings": timings, "episodes": episodes}

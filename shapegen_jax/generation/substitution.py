@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Iterator, Protocol, Sequence
+from typing import Collection, Iterator, Protocol, Sequence
 
 import numpy as np
 import trimesh
@@ -191,9 +191,14 @@ def anchor_objects(demo, object_name: str) -> list[str]:
 
 def substitutions(demo, plugged: PointMapper, object_name: str, indices: Sequence[int],
                   scales: Sequence[float], anchor: AnchorSource | None = None,
-                  timings: dict | None = None) -> Iterator[Substitution]:
+                  timings: dict | None = None,
+                  episodes: Collection[int] | None = None) -> Iterator[Substitution]:
     """Step 1 for every (shape, scale), shapes outer: W_aj of all keypoints of all
-    shapes in one vmapped call (and of the anchor's through its own library)."""
+    shapes in one vmapped call (and of the anchor's through its own library).
+
+    episodes: the ordinals (in that shapes-outer order) to yield, None: all. An
+    episode's substitution depends on its ordinal only, not on which others are made,
+    so a run split over processes makes the same episodes as one process."""
     timings = timings if timings is not None else {}
     for scale in scales:
         if scale <= 0:
@@ -208,14 +213,16 @@ def substitutions(demo, plugged: PointMapper, object_name: str, indices: Sequenc
                                                              list(anchor.indices)))
     timings["correspondence"] = timings.get("correspondence", 0.0) + (
         time.perf_counter() - began)
-    episode = 0
+    episode = -1
     for row, j in enumerate(indices):
         for scale in scales:
+            episode += 1
+            if episodes is not None and episode not in episodes:
+                continue
             sub = scaled_substitution(plugged, j, scale, demo, object_name, mapped_all[row])
             if anchor is not None:
                 anchor_row, m, anchor_scale = anchor.pick(episode)
                 sub = attach_anchor(demo, sub, scaled_substitution(
                     anchor.plugged, m, anchor_scale, demo, anchor.object_name,
                     anchor_mapped[anchor_row], anchored_by=object_name))
-            episode += 1
             yield sub

@@ -165,16 +165,41 @@ class EpisodeWriter:
             action = delta_rows(actions, widths)
         else:
             action = np.concatenate([state[1:], state[-1:]], 0) if self.action_is_next else state
+        self.add_rows(points, state, action, metadata)
+
+    def add_rows(self, points: np.ndarray, state: np.ndarray, action: np.ndarray,
+                 metadata: dict | None = None) -> None:
+        """Appends one episode given as stored rows: points [L, N, 3], state and action
+        [L, 10] in this store's layout (what `read_episode` of another store returns)."""
         data = self.root["data"]
         # Point clouds first, episode_ends last: a crash in between leaves frames past
         # the last end, which the next append-open cuts off.
-        data["point_cloud"].append(points)
-        data[self.state_key].append(state)
-        data["action"].append(action)
+        data["point_cloud"].append(np.asarray(points, np.float32))
+        data[self.state_key].append(np.asarray(state, np.float32))
+        data["action"].append(np.asarray(action, np.float32))
         episodes = list(self.root.attrs.get("episodes", []))
         episodes.append(json.loads(json.dumps(metadata or {}, default=_jsonable)))
         self.root.attrs["episodes"] = episodes
         self.root["meta/episode_ends"].append(np.asarray([self.num_frames], np.int64))
+
+    def truncate(self, num_episodes: int) -> None:
+        """Keeps the first num_episodes episodes only."""
+        ends = self.root["meta/episode_ends"]
+        if num_episodes < ends.shape[0]:
+            ends.resize((num_episodes,))
+            self._truncate_partial()
+
+    def episode_metadata(self) -> list[dict]:
+        """The metadata of every complete episode, in order."""
+        return list(self.root.attrs.get("episodes", []))[:self.num_episodes]
+
+    def read_episode(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """(points [L, N, 3], state [L, 10], action [L, 10], metadata) of episode index."""
+        ends = self.root["meta/episode_ends"][:]
+        start, end = (int(ends[index - 1]) if index else 0), int(ends[index])
+        data = self.root["data"]
+        return (data["point_cloud"][start:end], data[self.state_key][start:end],
+                data["action"][start:end], self.episode_metadata()[index])
 
 
 def _jsonable(value):

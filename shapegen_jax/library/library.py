@@ -43,6 +43,7 @@ from shapegen_jax.shapes.mesh_io import Normalization
 from shapegen_jax.shapes.sample_cache import training_samples
 from shapegen_jax.shapes.samplers import SDFSampleConfig, sample_surface
 from shapegen_jax.shapes.sources import ShapeLike, ShapeRecord, as_record
+from shapegen_jax.training.checkpoint import local_checkpointer
 from shapegen_jax.training.fit_sdf import (SDFFitConfig, fit_sdfs, init_sdf_params,
                                            stack_samples)
 from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, bbox_prealign,
@@ -360,7 +361,7 @@ class ShapeLibrary:
                 # Part labels travel with the mesh as a face attribute.
                 mesh.face_attributes["part"] = np.asarray(record.face_parts, np.int32)
             mesh.export(tmp / "meshes" / f"{record.name}.ply")
-        checkpointer = ocp.StandardCheckpointer()
+        checkpointer = local_checkpointer()
         checkpointer.save(tmp / "params", {"sdf": self.sdf_params, "warp": self.warp_params})
         checkpointer.wait_until_finished()
         (tmp / MANIFEST).write_text(json.dumps(self.manifest(), indent=2) + "\n")
@@ -408,7 +409,7 @@ class ShapeLibrary:
                     "warp": init_warp_params(config.warp.model, keys)}
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract)
         try:
-            params = ocp.StandardCheckpointer().restore(path / "params", abstract)
+            params = local_checkpointer().restore(path / "params", abstract)
         except Exception as error:  # orbax raises many types; name the directory instead
             raise CheckpointError(f"{path / 'params'}: corrupt or incompatible library "
                                   f"checkpoint for {num} shapes ({type(error).__name__}: "

@@ -2,8 +2,10 @@
 
     python experiments/generate.py --demo demos/hang_mug_0 --library libraries/mug \
         --out generated/hang_mug.zarr
+    python experiments/generate.py --demo 'demos/hang_mug_*' --out generated/hang_mug.zarr
+    bash launch/local.sh 2 .venv/bin/python experiments/generate.py --demo ...
 
-For the source object S_a of the demo (the annotated object of the library's category)
+For the source object S_a of each demo (the annotated object of the library's category)
 and every library shape j at the appendix's scales (bounding-box diagonal 0.8, 1.0 and
 1.2 x that of S_a), one episode is generated (shapegen_jax/generation/):
 
@@ -14,38 +16,48 @@ and every library shape j at the appendix's scales (bounding-box diagonal 0.8, 1
   5. the episode is appended to the DP3/ManiFlow zarr (writer.py).
 
 Ablations: nofwa (T~ = T^ = I: S_j only scaled, placed at T_t) and nogac (T^g = I).
-A missing default demo or library is made first (runs/inputs.py).
+A missing default demo or library is made first (runs/inputs.py), by process 0 alone.
+
+The episodes (demo x shape x scale, the units) are split over the run's processes
+(utils/distributed.py); each process appends its own to a shard under <out>.parts/, and
+process 0 merges them into <out> in plan order once all are done (generation/shards.py).
+A rerun of an interrupted run skips every finished episode.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import glob
+import json
 from pathlib import Path
 import time
 
 from shapegen_jax.demo import load_demo
-from shapegen_jax.errors import GenerationError
+from shapegen_jax.errors import GenerationError, MissingInputError
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.episodes import generate_episodes
 from shapegen_jax.generation.figures import episode_figure
+from shapegen_jax.generation.shards import ShardedDataset, Unit, episode_count
 from shapegen_jax.generation.substitution import (AnchorSource, anchor_objects, choose_object,
                                                   resolve_shapes)
-from shapegen_jax.generation.writer import EpisodeWriter
 from shapegen_jax.library import ShapeLibrary
 from shapegen_jax.runs import inputs
 from shapegen_jax.runs.workspace import Workspace, save_config
-from shapegen_jax.utils.config_flags import save_json
+from shapegen_jax.utils import distributed
+from shapegen_jax.utils.cache import content_key
+from shapegen_jax.utils.config_flags import save_json, to_dict
+from shapegen_jax.utils.distributed import ProcessGroup
 
 
 @dataclasses.dataclass(frozen=True)
 class GenerateConfig(GenerationConfig):
     """python experiments/generate.py --demo demos/hang_mug_0 --library libraries/mug"""
 
-    demo: str = ""  # source-demo folder; "": the built-in synthetic demo of `task` (made if missing).
+    demo: str = ""  # source-demo folder(s): comma-separated, globs allowed; "": the built-in synthetic demo of `task` (made if missing).
     task: str = "hang_mug"  # built-in demo's task when demo is "".
     library: str = ""  # Shape Library folder; "": <workdir>/libraries/<category of the demo's object>.
     anchor_library: str = ""  # library that substitutes anchor objects (pour_water's static mug); "": <workdir>/libraries/<their category>; "none": keep them as recorded.
-    out: str = ""  # output zarr; "": <workdir>/generated/<demo folder name>.zarr.
+    out: str = ""  # output zarr; "": <workdir>/generated/<demo folder name>.zarr (<first>_plus_<n-1> for n demos).
     out_dir: str = ""  # metrics, config, figures; "": <workdir>/results/generate_<demo folder name>.
     plug_cache: bool = True  # reuse W_a0 of an already plugged S_a from <workdir>/cache/plugs; false: always train.
     append: bool = False  # add episodes to an existing zarr instead of replacing it.
@@ -58,8 +70,16 @@ class GenerateConfig(GenerationConfig):
     action_mode: str = "absolute"  # zarr actions: absolute poses | delta (change to the next pose; generation/writer.py).
     figure: bool = True  # write a PNG/GIF of generated point clouds beside the source's.
 
+    def demo_patterns(self) -> list[str]:
+        return [p.strip() for p in self.demo.split(",") if p.strip()]
+
     def demo_name(self) -> str:
-        return Path(self.demo).name if self.demo else f"{self.task}_0"
+        patterns = self.demo_patterns()
+        if not patterns:
+            return f"{self.task}_0"
+        folders = expand_demos(patterns)
+        name = folders[0].name
+        return name if len(folders) == 1 else f"{name}_plus_{len(folders) - 1}"
 
     def zarr_path(self, workspace: Workspace) -> Path:
         return Path(self.out) if self.out else workspace.generated(self.demo_name())
@@ -80,57 +100,199 @@ QUICK = {
 }
 
 
-def substitution_inputs(config: GenerateConfig, workspace: Workspace, progress: bool = True):
-    """(demo, library folder, library) of a generation run: the demo and the library of
-    its gripped object's category, each made first if it is a missing default."""
-    demo = load_demo(inputs.demo_folder(workspace, config.task, config.demo, config.seed,
-                                        progress))
+def expand_demos(patterns: list[str]) -> list[Path]:
+    """The demo folders of --demo's comma-separated entries, globs expanded (sorted),
+    duplicates dropped. An entry that names nothing raises MissingInputError."""
+    folders: list[Path] = []
+    for pattern in patterns:
+        matches = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
+        if not matches:
+            raise MissingInputError(f"--demo {pattern}: matches no demo folder")
+        folders += [Path(m) for m in matches if Path(m) not in folders]
+    return folders
+
+
+def substitution_inputs(config: GenerateConfig, workspace: Workspace, progress: bool = True,
+                        folder: str = ""):
+    """(demo, library folder, library) of a generation run from one demo (`folder`, or
+    the config's single --demo): the demo and the library of its gripped object's
+    category, each made first if it is a missing default."""
+    demo = load_demo(inputs.demo_folder(workspace, config.task, folder or config.demo,
+                                        config.seed, progress))
     category = inputs.categories_to_substitute(demo)[0] if not config.library else ""
     library_dir = inputs.library_folder(workspace, category, config.library, progress)
     return demo, library_dir, ShapeLibrary.load(library_dir)
 
 
-def run(config: GenerateConfig, workspace: Workspace = Workspace(),
-        progress: bool = True) -> dict:
-    """Loads (or makes) the demo and the library, generates every episode, writes the
-    zarr, metrics.json, config.json and a figure. Returns the metrics."""
+@dataclasses.dataclass
+class SourceJob:
+    """One source demo of a run: what its episodes substitute, and from which library.
+    plugged and anchor are set by `plug_job`."""
+
+    demo: object
+    library_dir: Path
+    library: ShapeLibrary
+    object_name: str
+    indices: list[int]
+    plugged: object = None
+    anchor: AnchorSource | None = None
+
+    @property
+    def root(self) -> str:
+        return str(self.demo.root)
+
+    def num_episodes(self, config: GenerateConfig) -> int:
+        return len(self.indices) * len(config.scales)
+
+
+def source_jobs(config: GenerateConfig, workspace: Workspace,
+                progress: bool = True) -> list[SourceJob]:
+    """The SourceJob of every --demo folder (its inputs made first if missing defaults)."""
+    jobs = []
+    for folder in expand_demos(config.demo_patterns()) or [Path("")]:
+        demo, library_dir, library = substitution_inputs(config, workspace, progress,
+                                                         str(folder) if str(folder) != "." else "")
+        jobs.append(SourceJob(demo, library_dir, library,
+                              choose_object(demo, library.category, config.object),
+                              resolve_shapes(library, config.shapes, config.include_template)))
+    return jobs
+
+
+def plug_job(job: SourceJob, config: GenerateConfig, workspace: Workspace,
+             progress: bool = True) -> None:
+    """Plugs the job's S_a (and its anchor object) into their libraries."""
+    job.plugged = job.library.plug(job.demo.objects[job.object_name].mesh,
+                                   name=f"{job.object_name}_scan", progress=progress,
+                                   cache_dir=config.plug_cache_dir(workspace),
+                                   sample_cache=workspace.cache())
+    job.anchor = anchor_source(job.demo, job.object_name, config, workspace, progress)
+
+
+def run_fingerprint(config: GenerateConfig, jobs: list[SourceJob]) -> str:
+    """What decides the episodes: every generation setting, each demo's annotation and
+    each library's manifest (a rebuilt library is another run)."""
+    settings = {k: v for k, v in to_dict(config).items()
+                if k not in ("out_dir", "figure", "append", "plug_cache")}
+    texts = []
+    for job in jobs:
+        texts += [(Path(job.root) / "annotation.json").read_bytes(),
+                  (job.library_dir / "manifest.json").read_bytes()]
+    return content_key(settings, texts)
+
+
+def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bool = True,
+        process_group: ProcessGroup = ProcessGroup()) -> dict:
+    """Loads (or makes) the demos and the libraries, generates this process's share of
+    the episodes into its shard, and (process 0, once all are done) merges the zarr and
+    writes metrics.json, config.json and a figure. Returns the metrics (on other
+    processes: this process's own share of them)."""
+    pid, num = process_group.process_id, process_group.num_processes
     out_dir = config.results_dir(workspace)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_config(config, workspace, out_dir)
     began = time.perf_counter()
-    demo, library_dir, library = substitution_inputs(config, workspace, progress)
-    object_name = choose_object(demo, library.category, config.object)
-    indices = resolve_shapes(library, config.shapes, config.include_template)
-    t_loaded = time.perf_counter()
-    plugged = library.plug(demo.objects[object_name].mesh, name=f"{object_name}_scan",
-                           progress=progress, cache_dir=config.plug_cache_dir(workspace),
-                           sample_cache=workspace.cache())
-    anchor = anchor_source(demo, object_name, config, workspace, progress)
-    t_plugged = time.perf_counter()
+    if process_group.is_primary:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, workspace, out_dir)
+        jobs = source_jobs(config, workspace, progress)  # makes the missing defaults
+    distributed.barrier("generate/inputs")
+    if not process_group.is_primary:
+        jobs = source_jobs(config, workspace, progress=False)
+    units = [Unit(job.root, k) for job in jobs for k in range(job.num_episodes(config))]
     zarr_path = config.zarr_path(workspace)
-    writer = EpisodeWriter(zarr_path, config.num_points, append=config.append,
-                           action_is_next=config.action_is_next, state_key=config.state_key,
-                           action_mode=config.action_mode)
-    result = generate_episodes(demo, plugged, object_name, indices, config.scales, writer,
-                               config, progress=progress, anchor=anchor)
-    seconds_generate = time.perf_counter() - t_plugged
-    frames = sum(e["frames"] for e in result["episodes"])
+    dataset = ShardedDataset(zarr_path, units, run_fingerprint(config, jobs),
+                             dict(num_points=config.num_points,
+                                  action_is_next=config.action_is_next,
+                                  state_key=config.state_key, action_mode=config.action_mode))
+    if process_group.is_primary:
+        dataset.open(create=True)
+    distributed.barrier("generate/plan")
+    dataset.open(create=False)
+    finished = dataset.finished()
+    mine = [u for u in distributed.partition(units, pid, num) if u.key() not in finished]
+    distributed.log(f"generating {len(mine)} of {len(units)} episodes "
+                    f"({len(finished)} finished before)")
+    t_loaded = time.perf_counter()
+
+    needed = [job for job in jobs if any(u.demo == job.root for u in mine)]
+    if process_group.multi and config.plug_cache:
+        # Each plug is trained once, by one process, into the shared plug cache; then
+        # every process reads the ones its episodes need.
+        for job in distributed.partition(jobs, pid, num):
+            plug_job(job, config, workspace, progress)
+        distributed.barrier("generate/plugs")
+    for job in needed:
+        if job.plugged is None:
+            plug_job(job, config, workspace, progress)
+    t_plugged = time.perf_counter()
+
+    writer = dataset.writer(pid)
+    results = []
+    for job in needed:
+        results.append(generate_episodes(
+            job.demo, job.plugged, job.object_name, job.indices, config.scales, writer, config,
+            progress=progress, anchor=job.anchor,
+            episodes=[u.episode for u in mine if u.demo == job.root]))
+        for episode in results[-1]["episodes"]:
+            episode["demo"] = job.root
+    share = {"process": pid, "episodes": [e for r in results for e in r["episodes"]],
+             "timings": _summed([r["timings"] for r in results]),
+             "seconds_load": t_loaded - began, "seconds_plug": t_plugged - t_loaded,
+             "seconds_generate": time.perf_counter() - t_plugged,
+             "plug_cached": all(job.plugged.cached for job in needed)}
+    (dataset.parts / f"process_{pid}.json").write_text(json.dumps(share) + "\n")
+    distributed.barrier("generate/episodes")
+    if not process_group.is_primary:
+        return share
+    shares = [json.loads(p.read_text()) for p in sorted(dataset.parts.glob("process_*.json"))]
+    t_merge = time.perf_counter()
+    merged = dataset.merge(append=config.append)
+    seconds_merge = time.perf_counter() - t_merge
+    return _write_metrics(config, workspace, jobs, zarr_path, merged, shares, seconds_merge,
+                          num)
+
+
+def _summed(timings: list[dict]) -> dict:
+    out: dict = {}
+    for entry in timings:
+        for key, value in entry.items():
+            out[key] = out.get(key, 0.0) + value
+    return out
+
+
+def _write_metrics(config: GenerateConfig, workspace: Workspace, jobs: list[SourceJob],
+                   zarr_path: Path, merged: int, shares: list[dict], seconds_merge: float,
+                   num_processes: int) -> dict:
+    """metrics.json (and the figure) of a finished run, from every process's share."""
+    out_dir = config.results_dir(workspace)
+    order = {job.root: i for i, job in enumerate(jobs)}
+    episodes = sorted((e for share in shares for e in share["episodes"]),
+                      key=lambda e: (order[e["demo"]], e["episode"]))
+    frames = sum(e["frames"] for e in episodes)
+    # The processes generate side by side: the slowest one's time is the run's.
+    seconds_generate = max(share["seconds_generate"] for share in shares)
     figure = None
     if config.figure:
-        figure = episode_figure(demo, zarr_path, writer.num_episodes - len(result["episodes"]),
-                                out_dir, config)
+        figure = episode_figure(jobs[0].demo, zarr_path, episode_count(zarr_path) - merged, out_dir,
+                                config)
+    first = jobs[0]
     metrics = {
-        "demo": str(demo.root), "library": str(library_dir), "object": object_name,
-        "anchor_object": anchor.object_name if anchor else None,
-        "anchor_library": anchor.library_dir if anchor else None,
-        "zarr": str(zarr_path), "episodes": len(result["episodes"]),
+        "demo": ",".join(job.root for job in jobs), "library": str(first.library_dir),
+        "object": first.object_name,
+        "anchor_object": first.anchor.object_name if first.anchor else None,
+        "anchor_library": first.anchor.library_dir if first.anchor else None,
+        "zarr": str(zarr_path), "episodes": merged, "episodes_generated": len(episodes),
         "frames": frames, "num_points": config.num_points, "sampling": config.sampling,
-        "nofwa": config.nofwa, "nogac": config.nogac,
-        "seconds_load": t_loaded - began, "seconds_plug": t_plugged - t_loaded,
-        "plug_cached": plugged.cached,
-        "seconds_generate": seconds_generate,
+        "nofwa": config.nofwa, "nogac": config.nogac, "num_processes": num_processes,
+        "seconds_load": max(s["seconds_load"] for s in shares),
+        "seconds_plug": max(s["seconds_plug"] for s in shares),
+        "plug_cached": all(s["plug_cached"] for s in shares),
+        "seconds_generate": seconds_generate, "seconds_merge": seconds_merge,
         "fps": frames / max(seconds_generate, 1e-9),
-        "timings": result["timings"], "per_episode": result["episodes"],
+        "timings": _summed([s["timings"] for s in shares]),
+        "per_process": [{k: s[k] for k in ("process", "seconds_generate", "seconds_plug")}
+                        | {"episodes": len(s["episodes"]),
+                           "frames": sum(e["frames"] for e in s["episodes"])}
+                        for s in shares],
+        "per_episode": episodes,
         "figure": figure,
     }
     save_json(metrics, out_dir / "metrics.json")

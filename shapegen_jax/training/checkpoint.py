@@ -23,6 +23,23 @@ from shapegen_jax.errors import CheckpointError
 _FINGERPRINT_FILE = "fingerprint.json"
 
 
+def process_options(local: bool = True) -> ocp.options.MultiprocessingOptions:
+    """Which processes an orbax call involves. local: this process alone (a library file,
+    a fit on this process's own devices), so a multi-process run does not wait on peers
+    that are doing something else; else every process of the run (a fit over a global
+    mesh: each must save and restore, and process 0 writes what is shared)."""
+    if not local or jax.process_count() == 1:
+        return ocp.options.MultiprocessingOptions()
+    me = jax.process_index()
+    return ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me},
+                                              barrier_sync_key_prefix=f"process{me}")
+
+
+def local_checkpointer() -> ocp.StandardCheckpointer:
+    """A StandardCheckpointer that involves this process alone (`process_options`)."""
+    return ocp.StandardCheckpointer(multiprocessing_options=process_options(local=True))
+
+
 def fingerprint(*parts: Any) -> str:
     """A short hash of JSON-able parts and numpy arrays (by their bytes)."""
     digest = hashlib.sha256()
@@ -47,7 +64,10 @@ class TrainingCheckpointer:
     """
 
     def __init__(self, directory: Path | str | None, run_fingerprint: str, every: int,
-                 max_to_keep: int = 2):
+                 max_to_keep: int = 2, local: bool = True):
+        """local: the run is this process's alone; else every process of a multi-process
+        run constructs one, with equal arguments, and calls save and restore
+        (`process_options`)."""
         self.directory = Path(directory).resolve() if directory else None
         self.every = every
         self._manager = None
@@ -64,10 +84,13 @@ class TrainingCheckpointer:
                 raise CheckpointError(
                     f"{self.directory}: holds a checkpoint of a different run (fingerprint "
                     f"{found}, this run {run_fingerprint}); delete it or pick another directory")
-        else:
-            stamp.write_text(json.dumps({"fingerprint": run_fingerprint}) + "\n")
-        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep,
-                                               enable_async_checkpointing=False)
+        elif local or jax.process_index() == 0:
+            scratch = stamp.with_suffix(f".tmp{jax.process_index()}")
+            scratch.write_text(json.dumps({"fingerprint": run_fingerprint}) + "\n")
+            scratch.replace(stamp)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep, enable_async_checkpointing=False,
+            multiprocessing_options=process_options(local))
         self._manager = ocp.CheckpointManager(self.directory, options=options)
 
     @property
