@@ -10,7 +10,7 @@ config.json and library.png to --out_dir (default results/train_library_<categor
 
 from shapegen_jax.runs import train_library
 from shapegen_jax.runs.workspace import define_run_flags, run_from_flags
-from shapegen_jax.utils import cli
+from shapegen_jax.utils import cli, distributed
 
 define_run_flags(train_library.TrainLibraryConfig)
 
@@ -18,7 +18,10 @@ define_run_flags(train_library.TrainLibraryConfig)
 def main(argv):
     del argv
     config, workspace = run_from_flags(train_library.TrainLibraryConfig, train_library.QUICK)
-    metrics = train_library.run(config, workspace)
+    process_group = distributed.group()
+    metrics = train_library.run(config, workspace, process_group=process_group)
+    if not process_group.is_primary:
+        return
     print(f"library {metrics['library']}: {metrics['num_shapes']} shapes, template "
           f"{metrics['template']}; seconds_total={metrics['seconds_total']:.1f} "
           f"seconds_sdf={metrics['seconds_sdf']:.1f} "

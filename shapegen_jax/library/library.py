@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.sharding import Mesh
 import trimesh
 
 from shapegen_jax.errors import CheckpointError, ConfigError
@@ -43,11 +44,13 @@ from shapegen_jax.shapes.mesh_io import Normalization
 from shapegen_jax.shapes.sample_cache import training_samples
 from shapegen_jax.shapes.samplers import SDFSampleConfig, sample_surface
 from shapegen_jax.shapes.sources import ShapeLike, ShapeRecord, as_record
+from shapegen_jax.training import loop
 from shapegen_jax.training.checkpoint import local_checkpointer
 from shapegen_jax.training.fit_sdf import (SDFFitConfig, fit_sdfs, init_sdf_params,
                                            stack_samples)
 from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, bbox_prealign,
                                             fit_warps, init_warp_params, near_surface)
+from shapegen_jax.utils import distributed
 from shapegen_jax.utils.cache import ContentCache, content_key
 from shapegen_jax.utils.config_flags import from_dict, to_dict
 
@@ -129,7 +132,8 @@ class ShapeLibrary:
     def build(cls, meshes: Sequence[ShapeLike], template: int | str = 0,
               config: LibraryConfig = LibraryConfig(), category: str = "", seed: int = 0,
               checkpoint_dir: Path | str | None = None, progress: bool = True,
-              sample_cache: Path | str | None = None, **load_options) -> "ShapeLibrary":
+              sample_cache: Path | str | None = None, mesh: Mesh | None = None,
+              **load_options) -> "ShapeLibrary":
         """Fits the SDFs of all shapes and the warps W_0j from the template to the rest.
 
         meshes: trimesh meshes (metres, canonical frame), paths, ProceduralShapes or
@@ -137,6 +141,11 @@ class ShapeLibrary:
         template: index or name of the template shape.
         checkpoint_dir: orbax checkpoints of the SDF and warp fits (resumable).
         sample_cache: root of the GT SDF sample cache (None: utils.cache.default_root()).
+        mesh: the "shapes" Mesh the fits are sharded over; None: this process's devices.
+          A mesh over several processes (`loop.global_shapes_mesh()`) makes the build
+          one run of all of them: each computes the GT samples of its share of the
+          shapes into the shared sample cache, then the SDF and warp fits run as global
+          computations, and every process ends with the same library (`_fit_samples`).
         load_options: up_axis, front_axis, metric_size for paths.
         """
         if len(meshes) < 2:
@@ -161,11 +170,12 @@ class ShapeLibrary:
         began = time.perf_counter()
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
         sdf_params, sdf_metrics = _fit_shape_sdfs(records, config, seed,
-                                                  ckpt and ckpt / "sdf", progress, sample_cache)
+                                                  ckpt and ckpt / "sdf", progress, sample_cache,
+                                                  mesh)
         seconds_sdf = time.perf_counter() - began
         warp_params, warp_metrics = _fit_template_warps(
             records[0], records[1:], _take(sdf_params, slice(1, None)), config, seed,
-            ckpt and ckpt / "warp", progress, sample_cache)
+            ckpt and ckpt / "warp", progress, sample_cache, mesh)
         seconds_warps = time.perf_counter() - began - seconds_sdf
         identity = init_warp_params(config.warp.model, shape_key(seed, records[0].name)[None])
         metrics = [dict(sdf_metrics[0], template=True)]
@@ -185,10 +195,11 @@ class ShapeLibrary:
 
     def add_shapes(self, meshes: Sequence[ShapeLike], names: Sequence[str] | None = None,
                    progress: bool = True, checkpoint_dir: Path | str | None = None,
-                   sample_cache: Path | str | None = None, **load_options) -> list[int]:
+                   sample_cache: Path | str | None = None, mesh: Mesh | None = None,
+                   **load_options) -> list[int]:
         """Adds K shapes at once: their K SDFs in one vmapped fit, then their K warps
         W_0j in another; every existing parameter stays bit-identical. Returns the new
-        shapes' indices. sample_cache: as in build."""
+        shapes' indices. sample_cache, mesh: as in build."""
         if names is not None and len(names) != len(meshes):
             raise ConfigError(f"add_shapes: {len(meshes)} meshes but {len(names)} names")
         first = len(self.records)
@@ -203,10 +214,11 @@ class ShapeLibrary:
         _unique_names(records, taken=self.names)
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
         sdf_params, sdf_metrics = _fit_shape_sdfs(records, self.config, self.seed,
-                                                  ckpt and ckpt / "sdf", progress, sample_cache)
+                                                  ckpt and ckpt / "sdf", progress, sample_cache,
+                                                  mesh)
         warp_params, warp_metrics = _fit_template_warps(
             self.records[0], records, sdf_params, self.config, self.seed,
-            ckpt and ckpt / "warp", progress, sample_cache)
+            ckpt and ckpt / "warp", progress, sample_cache, mesh)
         self.records.extend(records)
         self.sdf_params = _concat([self.sdf_params, sdf_params])
         self.warp_params = _concat([self.warp_params, warp_params])
@@ -362,7 +374,10 @@ class ShapeLibrary:
                 mesh.face_attributes["part"] = np.asarray(record.face_parts, np.int32)
             mesh.export(tmp / "meshes" / f"{record.name}.ply")
         checkpointer = local_checkpointer()
-        checkpointer.save(tmp / "params", {"sdf": self.sdf_params, "warp": self.warp_params})
+        # As numpy: orbax refuses device arrays of one process in a multi-process run.
+        params = jax.tree_util.tree_map(np.asarray, {"sdf": self.sdf_params,
+                                                     "warp": self.warp_params})
+        checkpointer.save(tmp / "params", params)
         checkpointer.wait_until_finished()
         (tmp / MANIFEST).write_text(json.dumps(self.manifest(), indent=2) + "\n")
         shutil.rmtree(path, ignore_errors=True)
@@ -487,16 +502,29 @@ def _jitted_template_map(warp_model, sdf_model, refine_config):
     return _JIT_CACHE[key]
 
 
+def _fit_samples(records: Sequence[ShapeRecord], config: SDFSampleConfig,
+                 sample_cache: Path | str | None, mesh: Mesh | None) -> list:
+    """The GT SDF samples of every record. For a fit over several processes, each first
+    computes its share (`distributed.partition`) into the sample cache, which they share
+    (one machine, or a shared filesystem), so the slow host-side work (sign computation,
+    ray casts) is split; then every process reads them all back (cache hits)."""
+    if mesh is not None and loop.spans_processes(mesh) and config.use_cache:
+        for record in distributed.partition(records):
+            training_samples(record.mesh_unit, config, cache_dir=sample_cache)
+        distributed.barrier(f"library/samples/{content_key([r.name for r in records])}")
+    return [training_samples(r.mesh_unit, config, cache_dir=sample_cache) for r in records]
+
+
 def _fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed: int,
                     checkpoint_dir: Path | None, progress: bool,
-                    sample_cache: Path | str | None = None) -> tuple[dict, list[dict]]:
+                    sample_cache: Path | str | None = None,
+                    mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
     """Fits the SDFs of `records` in one vmapped run. Returns stacked params, metrics."""
-    samples = [training_samples(r.mesh_unit, config.samples, cache_dir=sample_cache)
-               for r in records]
+    samples = _fit_samples(records, config.samples, sample_cache, mesh)
     data = stack_samples([s.points for s in samples], [s.sdf for s in samples])
     result = fit_sdfs(data, _stack_keys(seed, [r.name for r in records]), config.sdf,
                       checkpoint_dir=checkpoint_dir, progress=progress,
-                      names=[r.name for r in records])
+                      names=[r.name for r in records], mesh=mesh)
     metrics = [{"sdf_final_loss": float(result.losses[k, -1]),
                 "sdf_seconds": result.seconds / len(records)} for k in range(len(records))]
     return result.params, metrics
@@ -504,8 +532,8 @@ def _fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed:
 
 def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], target_params,
                         config: LibraryConfig, seed: int, checkpoint_dir: Path | None,
-                        progress: bool,
-                        sample_cache: Path | str | None = None) -> tuple[dict, list[dict]]:
+                        progress: bool, sample_cache: Path | str | None = None,
+                        mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
     """Fits W_0j for every target in one vmapped run. Returns stacked params, metrics."""
     samples = training_samples(template.mesh_unit, config.samples, cache_dir=sample_cache)
     points, sdf = near_surface(samples.points, samples.sdf, config.warp_band)
@@ -515,7 +543,8 @@ def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], t
                        config.warp, **_surface_pair(template, targets, config, True),
                        prealign_scales=bbox_prealign(_extents(template),
                                                      [_extents(r) for r in targets]),
-                       checkpoint_dir=checkpoint_dir, progress=progress, names=names)
+                       checkpoint_dir=checkpoint_dir, progress=progress, names=names,
+                       mesh=mesh)
     metrics = [dict({f"warp_final_{term}": float(result.losses[k, -1, i])
                      for i, term in enumerate(LOSS_TERMS)},
                     warp_seconds=result.seconds / len(targets)) for k in range(len(targets))]

@@ -15,14 +15,17 @@ import dataclasses
 from pathlib import Path
 import time
 
+import jax
 import numpy as np
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.library.library import LibraryConfig, ShapeLibrary
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes.samplers import sample_surface
+from shapegen_jax.training.loop import global_shapes_mesh
 from shapegen_jax.shapes.sources import resolve_shapes
 from shapegen_jax.utils.config_flags import save_json
+from shapegen_jax.utils.distributed import ProcessGroup
 from shapegen_jax.visualization.figures import point_sets_figure
 
 
@@ -94,11 +97,17 @@ def library_records(category: str, num_shapes: int, first_seed: int = 0, where: 
 
 
 def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
-        progress: bool = True) -> dict:
-    """Builds and saves the library; writes metrics.json, config.json and the figure."""
+        progress: bool = True, process_group: ProcessGroup = ProcessGroup()) -> dict:
+    """Builds and saves the library; writes metrics.json, config.json and the figure.
+
+    In a multi-process run (`process_group`) every process calls this: the processes
+    split the GT samples of the shapes, the fits run over the global "shapes" mesh, and
+    process 0 saves the library and writes the results (the others return the same
+    metrics without writing)."""
     out_dir = config.results_dir(workspace)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_config(config, workspace, out_dir)
+    if process_group.is_primary:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, workspace, out_dir)
     records = library_records(config.category, config.num_shapes + 1, config.first_seed,
                               config.where, mesh_dir=config.mesh_dir, up_axis=config.up_axis,
                               front_axis=config.front_axis or None,
@@ -113,8 +122,12 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
     library = ShapeLibrary.build(records, template=template, config=config.library,
                                  category=config.category, seed=config.seed,
                                  checkpoint_dir=checkpoint_dir, progress=progress,
-                                 sample_cache=workspace.cache())
+                                 sample_cache=workspace.cache(),
+                                 mesh=global_shapes_mesh() if process_group.multi else None)
     seconds_total = time.perf_counter() - began
+    if not process_group.is_primary:
+        return {"library": str(library_dir), "num_shapes": library.num_shapes,
+                "seconds_total": seconds_total}
     path = library.save(library_dir)
 
     figure = correspondence_figure(library, config.figure_points, out_dir / "library.png",
@@ -128,6 +141,8 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
         "seconds_sdf": library.timings["seconds_sdf"],
         "seconds_warps": library.timings["seconds_warps"],
         "seconds_per_warp": library.timings["seconds_warps"] / num_warps,
+        "num_processes": process_group.num_processes,
+        "devices": jax.device_count(),
         "warps": {name: {k: v for k, v in fit.items() if k.startswith("warp_final")}
                   for name, fit in zip(library.names[1:], library.fit_metrics[1:])},
         "library": str(path),

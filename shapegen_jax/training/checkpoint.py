@@ -99,15 +99,15 @@ class TrainingCheckpointer:
         return self._manager is not None
 
     def restore_or(self, state: Any) -> tuple[int, Any]:
-        """The latest saved (step, state), or (0, state) if nothing was saved."""
+        """The latest saved (step, state), or (0, state) if nothing was saved. state: a
+        pytree of numpy arrays (host-side, like what is saved), the restore's target."""
         if self._manager is None:
             return 0, state
         step = self._manager.latest_step()
         if step is None:
             return 0, state
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state)
         try:
-            restored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+            restored = self._manager.restore(step, args=ocp.args.StandardRestore(state))
         except Exception as error:  # orbax raises many types; name the directory instead.
             raise CheckpointError(f"{self.directory}: checkpoint at step {step} is corrupt "
                                   f"({type(error).__name__}: {str(error)[:200]})") from None

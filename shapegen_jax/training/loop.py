@@ -37,6 +37,7 @@ from typing import Any, Callable, Collection, Mapping
 import chex
 import jax
 import jax.numpy as jnp
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import numpy as np
 import optax
@@ -126,6 +127,28 @@ def shapes_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), (SHAPES_AXIS,))
 
 
+def global_shapes_mesh() -> Mesh:
+    """The "shapes" Mesh over every device of every process of the run, ordered by
+    process (so each process holds one contiguous block of rows). One process: all its
+    devices, as `shapes_mesh()`."""
+    return shapes_mesh(sorted(jax.devices(), key=lambda d: (d.process_index, d.id)))
+
+
+def spans_processes(mesh: Mesh) -> bool:
+    """Whether some of the mesh's devices belong to other processes."""
+    return any(d.process_index != jax.process_index() for d in mesh.devices.flat)
+
+
+def to_host(tree):
+    """Every leaf as a numpy array on this host, gathered from every process when the
+    array is split over several (a global fit's result)."""
+    def gather(leaf):
+        if isinstance(leaf, jax.Array) and not leaf.is_fully_addressable:
+            return np.asarray(multihost_utils.process_allgather(leaf, tiled=True))
+        return np.asarray(leaf)
+    return jax.tree_util.tree_map(gather, tree)
+
+
 def point_model_init(model) -> Callable:
     """init(init_key [2]) -> params of ONE flax model of points [N, 3] (both fits' models);
     parameter shapes do not depend on N, so one dummy point initialises it."""
@@ -199,21 +222,35 @@ def _train_chunk(objective: Objective, names: tuple[str, ...], shared: frozenset
     return jax.jit(chunk, donate_argnums=(0, 1))
 
 
+def _put(leaf, sharding: NamedSharding) -> jax.Array:
+    """A host value placed by `sharding`: each process puts the parts its own devices
+    hold (every process passes the same value), so it works for a mesh that spans
+    several processes as for a local one."""
+    leaf = np.asarray(leaf)
+    return jax.make_array_from_callback(leaf.shape, sharding, lambda index: leaf[index])
+
+
 def _put_stacked(tree, padded: int, sharding: NamedSharding):
     """Places every leaf split over the mesh, axis 0 padded up to `padded` with copies of
-    the last row (host-side; leaves that need no padding go to the devices as they are)."""
+    the last row (host-side)."""
     def put(leaf):
+        leaf = np.asarray(leaf)
         extra = padded - leaf.shape[0]
         if extra:
-            leaf = np.asarray(leaf)
             leaf = np.concatenate([leaf, np.repeat(leaf[-1:], extra, axis=0)])
-        return jax.device_put(leaf, sharding)
+        return _put(leaf, sharding)
     return jax.tree_util.tree_map(put, tree)
 
 
+def _host_rows(tree, num: int):
+    """The first `num` rows of every leaf, as numpy on this host (gathered from every
+    process): what checkpoints hold, so a run may resume on another layout."""
+    return jax.tree_util.tree_map(lambda leaf: leaf[:num], to_host(tree))
+
+
 def _unpad(tree, num: int):
-    """The first `num` rows of every leaf, gathered onto the default device."""
-    return jax.tree_util.tree_map(lambda leaf: jnp.asarray(np.asarray(leaf)[:num]), tree)
+    """The first `num` rows of every leaf, on the default device."""
+    return jax.tree_util.tree_map(jnp.asarray, _host_rows(tree, num))
 
 
 def _check_data(data: Mapping[str, Any], shared: Collection[str], num: int) -> None:
@@ -273,6 +310,9 @@ def train(objective: Objective, keys: jax.Array, data: Mapping[str, Any], schedu
     run_id: fingerprint of everything that determines the run (`checkpoint.fingerprint`);
       a checkpoint in `checkpoint_dir` of another run is refused, one of this run resumed.
     mesh: a Mesh with a "shapes" axis to shard the K models over; None: all local devices.
+      A mesh over several processes' devices (`global_shapes_mesh`) makes this one
+      global computation: every process calls train with the same arguments, trains
+      the rows its devices hold, and gets every model's result.
     on_chunk: called after every chunk as on_chunk(step, schedule.steps, losses); None: a
       tqdm bar titled `desc`, models labelled by `names` (no report if not `progress`).
     """
@@ -286,15 +326,19 @@ def train(objective: Objective, keys: jax.Array, data: Mapping[str, Any], schedu
     train_chunk = _train_chunk(objective, tuple(sorted(data)), shared, mesh)
 
     state, data_keys = initial_state(objective, keys)
-    checkpointer = TrainingCheckpointer(checkpoint_dir, run_id, schedule.checkpoint_every)
+    checkpointer = TrainingCheckpointer(checkpoint_dir, run_id, schedule.checkpoint_every,
+                                        local=not spans_processes(mesh))
     bar = None
     try:
-        start, state = checkpointer.restore_or(state)
+        start = 0
+        if checkpointer.enabled:  # restored host-side, like what is saved
+            start, state = checkpointer.restore_or(to_host(state))
         stacked = NamedSharding(mesh, P(SHAPES_AXIS))
         replicated = NamedSharding(mesh, P())
         state, data_keys = _put_stacked((state, data_keys), padded, stacked)
-        data = {name: jax.device_put(value, replicated) if name in shared
-                else _put_stacked(value, padded, stacked) for name, value in data.items()}
+        data = {name: jax.tree_util.tree_map(lambda leaf: _put(leaf, replicated), value)
+                if name in shared else _put_stacked(value, padded, stacked)
+                for name, value in data.items()}
         if on_chunk is None and progress:
             on_chunk = bar = ProgressBar(schedule.steps, start, desc, names)
 
@@ -304,15 +348,17 @@ def train(objective: Objective, keys: jax.Array, data: Mapping[str, Any], schedu
         step = start
         while step < schedule.steps:
             end = schedule.chunk_end(step)
-            steps = jax.device_put(np.arange(step, end, dtype=np.int32), replicated)
+            steps = _put(np.arange(step, end, dtype=np.int32), replicated)
             params, opt_state, (chunk_totals, chunk_terms) = train_chunk(
                 state["params"], state["opt_state"], data, data_keys, steps)
             state = {"params": params, "opt_state": opt_state}
-            totals[:, step:end] = np.asarray(chunk_totals)[:num]
-            terms[:, step:end] = np.asarray(chunk_terms)[:num]
+            chunk_totals, chunk_terms = to_host((chunk_totals, chunk_terms))
+            totals[:, step:end] = chunk_totals[:num]
+            terms[:, step:end] = chunk_terms[:num]
             step = end
             if checkpointer.enabled:  # gathering the state costs a copy: only to save it
-                checkpointer.maybe_save(step, _unpad(state, num), force=step == schedule.steps)
+                checkpointer.maybe_save(step, _host_rows(state, num),
+                                        force=step == schedule.steps)
             if on_chunk is not None:
                 last = {TOTAL: totals[:, end - 1]}
                 last.update({n: terms[:, end - 1, i]
