@@ -204,9 +204,9 @@ class ShapeLibrary:
             raise ConfigError(f"add_shapes: {len(meshes)} meshes but {len(names)} names")
         first = len(self.records)
         records = []
-        for k, mesh in enumerate(meshes):
+        for k, shape in enumerate(meshes):
             name = names[k] if names else None
-            record = as_record(mesh, name=name or f"shape_{first + k}",
+            record = as_record(shape, name=name or f"shape_{first + k}",
                                category=self.category, **load_options)
             if name:
                 record.name = name
