@@ -24,9 +24,10 @@ def main(argv):
     config, workspace = run_from_flags(generate.GenerateConfig, generate.QUICK)
     process_group = distributed.group()
     metrics = generate.run(config, workspace, process_group=process_group)
-    if not process_group.is_primary:
-        print(f"process {process_group.process_id}: {len(metrics['episodes'])} episodes "
-              f"generated in {metrics['seconds_generate']:.1f} s; process 0 merged them")
+    if not process_group.is_primary or config.share:
+        print(f"share {config.share_of(process_group)}: {len(metrics['episodes'])} episodes "
+              f"generated in {metrics['seconds_generate']:.1f} s into {config.zarr_path(workspace)}"
+              f".parts; {'process 0 merged them' if process_group.multi else 'a plain run merges'}")
         return
     print(f"{metrics['episodes']} episodes, {metrics['frames']} frames of "
           f"{metrics['num_points']} points from {metrics['demo']} ({metrics['object']}) -> "

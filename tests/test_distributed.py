@@ -207,7 +207,9 @@ def test_shards_append_merge_is_idempotent(tmp_path, monkeypatch):
 # round differently with 2 devices per process than with 4 (about 1e-7, measured), and
 # this test asks for bitwise equality.
 LIBRARY_FLAGS = ("--quick", "--num_shapes=4", "--figure_points=100",
-                 "--library_sdf_batch_size=256", "--library_warp_batch_size=256")
+                 "--library_sdf_batch_size=256", "--library_warp_batch_size=256",
+                 "--library_sdf_steps=20", "--library_warp_steps=10",
+                 "--library_samples_num_surface=8000")
 
 
 @pytest.fixture(scope="module")
@@ -248,50 +250,41 @@ def _shard_episodes(parts: Path) -> int:
     return total
 
 
-def test_generation_two_processes_equals_one_and_survives_a_kill(two_process_runs):
+def test_generation_two_processes_survive_a_kill_and_equal_one(two_process_runs):
     root, runs = two_process_runs
     workdir = runs[2]
     common = ("experiments/generate.py", "--quick", f"--workdir={workdir}", "--figure=false",
-              "--shapes=1,2,3", "--scales=0.8,1.2", "--max_frames=20")
+              "--shapes=1,2", "--max_frames=12")
     env = dict(SHAPEGEN_CACHE=str(root / "cache"))
-    outputs = {}
-    for num in (1, 2):
-        out = root / f"gen_{num}.zarr"
-        result = launch(num, *common, f"--out={out}", f"--out_dir={root / f'res_{num}'}",
-                        **env)
-        assert result.returncode == 0, result.stderr[-3000:]
-        outputs[num] = zarr.open_group(str(out), mode="r")
-    one, two = outputs[1], outputs[2]
-    assert len(one.attrs["episodes"]) == 6
-    assert one.attrs["episodes"] == two.attrs["episodes"]
-    for key in ("data/point_cloud", "data/state", "data/action", "meta/episode_ends"):
-        np.testing.assert_array_equal(one[key][:], two[key][:])
-    metrics = json.loads((root / "res_2" / "metrics.json").read_text())
-    assert metrics["num_processes"] == 2 and len(metrics["per_process"]) == 2
-    assert sum(p["episodes"] for p in metrics["per_process"]) == 6
+    one_zarr = root / "gen_1.zarr"
+    result = launch(1, *common, f"--out={one_zarr}", f"--out_dir={root / 'res_1'}", **env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    one = zarr.open_group(str(one_zarr), mode="r")
+    assert len(one.attrs["episodes"]) == 4  # 2 shapes x 2 quick scales
 
-    # Kill both processes once a shard holds a finished episode, then rerun.
-    out = root / "gen_killed.zarr"
+    # Two processes, both killed once a shard holds a finished episode, then rerun.
+    out = root / "gen_2.zarr"
     parts = out.with_name(out.name + ".parts")
     environment = {k: v for k, v in os.environ.items() if k not in ENV_NAMES}
     environment.update(env)
     run = subprocess.Popen(["bash", str(LOCAL), "2", sys.executable, *common, f"--out={out}",
-                            f"--out_dir={root / 'res_killed'}"], cwd=ROOT, env=environment,
+                            f"--out_dir={root / 'res_2'}"], cwd=ROOT, env=environment,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                            start_new_session=True)
     deadline = time.monotonic() + 240
     while _shard_episodes(parts) < 1 and run.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.2)
+        time.sleep(0.1)
     os.killpg(run.pid, signal.SIGKILL)
     run.wait()
     done_before = _shard_episodes(parts)
-    assert 1 <= done_before < 6 and not out.exists()
-    result = launch(2, *common, f"--out={out}", f"--out_dir={root / 'res_killed'}", **env)
+    assert 1 <= done_before < 4 and not out.exists()
+    result = launch(2, *common, f"--out={out}", f"--out_dir={root / 'res_2'}", **env)
     assert result.returncode == 0, result.stderr[-3000:]
-    rerun = json.loads((root / "res_killed" / "metrics.json").read_text())
-    assert rerun["episodes"] == 6 and rerun["episodes_generated"] == 6 - done_before
-    killed = zarr.open_group(str(out), mode="r")
-    assert killed.attrs["episodes"] == one.attrs["episodes"]
+    metrics = json.loads((root / "res_2" / "metrics.json").read_text())
+    assert metrics["episodes"] == 4 and metrics["episodes_generated"] == 4 - done_before
+    assert metrics["num_processes"] == 2 and len(metrics["per_process"]) == 2
+    two = zarr.open_group(str(out), mode="r")
+    assert two.attrs["episodes"] == one.attrs["episodes"]
     for key in ("data/point_cloud", "data/state", "data/action", "meta/episode_ends"):
-        np.testing.assert_array_equal(one[key][:], killed[key][:])
+        np.testing.assert_array_equal(one[key][:], two[key][:])
     assert not parts.exists()

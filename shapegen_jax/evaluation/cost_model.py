@@ -248,3 +248,52 @@ def cost_figure(ours: StageTimes, n_shapes: Sequence[int], n_demos: Sequence[int
     fig.suptitle(f"ShapeGen T (solid) and teleoperation T' (dashed), t(N_shape) = "
                  f"{format_seconds(acquire)} x N_shape", fontsize=10)
     return save_figure(fig, path)
+
+
+# ------------------------------------------------------------------ scale-out cost model
+
+@dataclasses.dataclass(frozen=True)
+class ScaleCosts:
+    """Machine seconds per unit of a library build and of generation on one kind of
+    host, for predicting multi-host runs (`predict_scale`)."""
+
+    t_samples: float  # ground-truth SDF samples of one shape, one process (host CPU).
+    t_sdf: float  # one neural SDF, per shape of the host's vmapped fit.
+    t_wrp: float  # one library warp W_0j, per warp of the host's vmapped fit.
+    t_plug: float  # plugging one scan S_a: its samples and W_a0.
+    fps_process: float  # generated frames per second of one process.
+    host_speedup: float  # a host's frames/s (and sample rate) with all its processes / one process's.
+    t_merge_frame: float  # merging one generated frame into the dataset (process 0, serial).
+
+
+def predict_scale(costs: ScaleCosts, n_shapes: int, n_demos: int, per_demo: int,
+                  frames_per_demo: int, hosts: int) -> dict:
+    """Predicted wall seconds of building an n_shapes library and generating per_demo
+    demos from each of n_demos source demos (one scan each) on `hosts` hosts: every
+    stage splits evenly over the hosts (the fits have no communication, the processes
+    of a host share its cores), except the merge, which process 0 does alone."""
+    host_rate = costs.host_speedup
+    library = n_shapes * (costs.t_samples / host_rate + costs.t_sdf + costs.t_wrp) / hosts
+    plugs = math.ceil(n_demos / hosts) * costs.t_plug
+    frames = n_demos * per_demo * frames_per_demo
+    generation = frames / (hosts * costs.fps_process * host_rate)
+    merge = frames * costs.t_merge_frame
+    return {"hosts": hosts, "library_s": library, "plugs_s": plugs,
+            "generation_s": generation, "merge_s": merge,
+            "total_s": library + plugs + generation + merge}
+
+
+def predict_local_generation(episode_frames: Sequence[int], processes: int, cores: int,
+                             s_per_frame: float, startup_s: float,
+                             t_merge_frame: float) -> dict:
+    """Predicted seconds of one generation run of `processes` processes on a host of
+    `cores` cores, from one process's measured costs: the round-robin share with the most
+    frames sets the generation time, processes beyond the cores slow each other down in
+    proportion, and process 0 merges every frame at the end."""
+    contention = max(1.0, processes / cores)
+    slowest = max(sum(episode_frames[p::processes]) for p in range(processes))
+    generate = slowest * s_per_frame * contention
+    merge = sum(episode_frames) * t_merge_frame
+    return {"seconds_generate": generate, "seconds_merge": merge,
+            "wall_s": startup_s * contention + generate + merge,
+            "fps": sum(episode_frames) / generate}

@@ -21,7 +21,9 @@ A missing default demo or library is made first (runs/inputs.py), by process 0 a
 The episodes (demo x shape x scale, the units) are split over the run's processes
 (utils/distributed.py); each process appends its own to a shard under <out>.parts/, and
 process 0 merges them into <out> in plan order once all are done (generation/shards.py).
-A rerun of an interrupted run skips every finished episode.
+A rerun of an interrupted run skips every finished episode. --share i/n makes one share
+without a process group (a SLURM job-array task, launch/slurm/generate.sbatch); a plain
+run afterwards finds every episode finished and merges.
 """
 
 from __future__ import annotations
@@ -69,6 +71,19 @@ class GenerateConfig(GenerationConfig):
     state_key: str = "state"  # zarr state array: state | agent_pos (DemoGen, DP3 real-robot datasets).
     action_mode: str = "absolute"  # zarr actions: absolute poses | delta (change to the next pose; generation/writer.py).
     figure: bool = True  # write a PNG/GIF of generated point clouds beside the source's.
+    share: str = ""  # "i/n": make only the i-th of n round-robin shares of the episodes into <out>.parts/, no merge (job arrays; a plain rerun merges); "": this run's process group's share, then merge.
+
+    def share_of(self, process_group: ProcessGroup) -> tuple[int, int]:
+        """(index, count) of the share of the episodes this process makes."""
+        if not self.share:
+            return process_group.process_id, process_group.num_processes
+        index, _, count = self.share.partition("/")
+        if not (index.isdigit() and count.isdigit() and 0 <= int(index) < int(count)):
+            raise GenerationError(f"share: '{self.share}' is not i/n with 0 <= i < n")
+        if process_group.multi:
+            raise GenerationError("share: a run of several processes splits the episodes "
+                                  "itself; give --share to single-process runs only")
+        return int(index), int(count)
 
     def demo_patterns(self) -> list[str]:
         return [p.strip() for p in self.demo.split(",") if p.strip()]
@@ -172,7 +187,7 @@ def run_fingerprint(config: GenerateConfig, jobs: list[SourceJob]) -> str:
     """What decides the episodes: every generation setting, each demo's annotation and
     each library's manifest (a rebuilt library is another run)."""
     settings = {k: v for k, v in to_dict(config).items()
-                if k not in ("out_dir", "figure", "append", "plug_cache")}
+                if k not in ("out_dir", "figure", "append", "plug_cache", "share")}
     texts = []
     for job in jobs:
         texts += [(Path(job.root) / "annotation.json").read_bytes(),
@@ -186,7 +201,7 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
     the episodes into its shard, and (process 0, once all are done) merges the zarr and
     writes metrics.json, config.json and a figure. Returns the metrics (on other
     processes: this process's own share of them)."""
-    pid, num = process_group.process_id, process_group.num_processes
+    pid, num = config.share_of(process_group)
     out_dir = config.results_dir(workspace)
     began = time.perf_counter()
     if process_group.is_primary:
@@ -240,7 +255,7 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
              "plug_cached": all(job.plugged.cached for job in needed)}
     (dataset.parts / f"process_{pid}.json").write_text(json.dumps(share) + "\n")
     distributed.barrier("generate/episodes")
-    if not process_group.is_primary:
+    if not process_group.is_primary or config.share:
         return share
     shares = [json.loads(p.read_text()) for p in sorted(dataset.parts.glob("process_*.json"))]
     t_merge = time.perf_counter()
