@@ -131,6 +131,26 @@ def test_plug_cache_reuses_the_warp_and_misses_on_another_shape(library, plugged
     assert library._plug_key(renamed) != key
 
 
+def test_plug_shapes_fits_many_scans_as_single_plugs(library, plugged):
+    """K scans plugged in one vmapped fit: each W_a0 is the one `plug` trains alone
+    (a scan's batches depend on its own key and samples only)."""
+    other = ellipsoid([0.06, 0.05, 0.045])
+    many = library.plug_shapes([ellipsoid(PLUGGED_BLOB), other],
+                               names=[plugged.record.name, "other"], progress=False)
+    alone = library.plug(other, name="other", progress=False)
+    points = plugged.record.mesh.vertices[:40]
+    for single, batched in ((plugged, many[0]), (alone, many[1])):
+        assert batched.record.name == single.record.name
+        for a, b in zip(jax.tree_util.tree_leaves(single.warp_params),
+                        jax.tree_util.tree_leaves(batched.warp_params)):
+            assert a.shape == b.shape
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+        np.testing.assert_allclose(batched.map_points(points, [1, 2]),
+                                   single.map_points(points, [1, 2]), atol=1e-4)
+    with pytest.raises(ConfigError, match="2 meshes but 1 names"):
+        library.plug_shapes([other, other], names=["x"])
+
+
 def test_not_a_library_and_corrupt_checkpoint(library, tmp_path):
     with pytest.raises(CheckpointError, match="not a shape library"):
         ShapeLibrary.load(tmp_path)

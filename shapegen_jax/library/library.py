@@ -266,20 +266,58 @@ class ShapeLibrary:
                     checkpoint_dir: Path | str | None, progress: bool,
                     sample_cache: Path | str | None) -> "PluggedShape":
         """Fits W_a0 from S_a's samples near its surface to the template's SDF."""
-        samples = training_samples(record.mesh_unit, self.config.samples,
-                                   cache_dir=sample_cache)
-        points, sdf = near_surface(samples.points, samples.sdf, self.config.warp_band)
-        result = fit_warps(points[None], sdf[None], _take(self.sdf_params, slice(0, 1)),
-                           self.config.sdf.model, shape_key(self.seed, record.name)[None],
-                           self.config.warp,
-                           **_surface_pair(record, [self.records[0]], self.config, False),
-                           prealign_scales=bbox_prealign(_extents(record),
-                                                         [_extents(self.records[0])]),
-                           checkpoint_dir=checkpoint_dir, progress=progress,
-                           names=[f"{record.name}->{self.names[0]}"])
-        return PluggedShape(library=self, record=record, warp_params=result.params,
-                            seconds=time.perf_counter() - began,
-                            final_losses=result.losses[0, -1].tolist())
+        return self._train_plugs([record], began, checkpoint_dir, progress, sample_cache)[0]
+
+    def _train_plugs(self, records: Sequence[ShapeRecord], began: float,
+                     checkpoint_dir: Path | str | None, progress: bool,
+                     sample_cache: Path | str | None,
+                     mesh: Mesh | None = None) -> list["PluggedShape"]:
+        """Fits W_a0 for every record in one vmapped run (each from its own samples near
+        its surface, to the template's SDF), sharded over `mesh` (as in build)."""
+        near = [near_surface(s.points, s.sdf, self.config.warp_band)
+                for s in _fit_samples(records, self.config.samples, sample_cache, mesh)]
+        size = max(len(points) for points, _ in near)
+        points = np.zeros((len(near), size, 3), np.float32)
+        sdf = np.zeros((len(near), size), np.float32)
+        for k, (p, d) in enumerate(near):
+            points[k, :len(p)], sdf[k, :len(d)] = p, d
+        surfaces = {}
+        if self.config.warp.coverage_weight > 0:  # L_cov: each scan's surface, the template's
+            template = _surface(self.records[0], self.config)
+            surfaces = {"source_surface": np.stack([_surface(r, self.config) for r in records]),
+                        "target_surface": np.stack([template] * len(records))}
+        result = fit_warps(points, sdf, _take(self.sdf_params, np.zeros(len(records), int)),
+                           self.config.sdf.model,
+                           _stack_keys(self.seed, [r.name for r in records]), self.config.warp,
+                           source_counts=np.array([len(p) for p, _ in near], np.int32),
+                           **surfaces,
+                           prealign_scales=bbox_prealign(
+                               np.stack([_extents(r) for r in records]),
+                               [_extents(self.records[0])] * len(records)),
+                           checkpoint_dir=checkpoint_dir, progress=progress, mesh=mesh,
+                           names=[f"{r.name}->{self.names[0]}" for r in records])
+        seconds = time.perf_counter() - began
+        return [PluggedShape(library=self, record=record,
+                             warp_params=_take(result.params, slice(k, k + 1)),
+                             seconds=seconds / len(records),
+                             final_losses=result.losses[k, -1].tolist())
+                for k, record in enumerate(records)]
+
+    def plug_shapes(self, meshes: Sequence[ShapeLike], names: Sequence[str] | None = None,
+                    progress: bool = True, checkpoint_dir: Path | str | None = None,
+                    sample_cache: Path | str | None = None, mesh: Mesh | None = None,
+                    **load_options) -> list["PluggedShape"]:
+        """Plugs K scans at once: their K warps W_a0 in one vmapped fit, sharded over
+        `mesh` (over several processes too, as in build: each computes its share of the
+        scans' samples). Returns one PluggedShape per scan, in order. No plug cache."""
+        if names is not None and len(names) != len(meshes):
+            raise ConfigError(f"plug_shapes: {len(meshes)} meshes but {len(names)} names")
+        records = [as_record(m, name=names[k] if names else f"plugged_{k}",
+                             category=self.category, **load_options)
+                   for k, m in enumerate(meshes)]
+        _unique_names(records)
+        return self._train_plugs(records, time.perf_counter(), checkpoint_dir, progress,
+                                 sample_cache, mesh)
 
     def _plug_key(self, record: ShapeRecord) -> str:
         """What W_a0 depends on, hashed: the template's SDF params and mesh, S_a's mesh
@@ -509,7 +547,10 @@ def _fit_samples(records: Sequence[ShapeRecord], config: SDFSampleConfig,
     (one machine, or a shared filesystem), so the slow host-side work (sign computation,
     ray casts) is split; then every process reads them all back (cache hits)."""
     if mesh is not None and loop.spans_processes(mesh) and config.use_cache:
-        for record in distributed.partition(records):
+        share = distributed.partition(records)
+        distributed.log(f"GT samples of {len(share)} of {len(records)} shapes: "
+                        + ", ".join(r.name for r in share))
+        for record in share:
             training_samples(record.mesh_unit, config, cache_dir=sample_cache)
         distributed.barrier(f"library/samples/{content_key([r.name for r in records])}")
     return [training_samples(r.mesh_unit, config, cache_dir=sample_cache) for r in records]
@@ -540,7 +581,7 @@ def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], t
     names = [r.name for r in targets]
     result = fit_warps(points, sdf, target_params, config.sdf.model,
                        _stack_keys(seed, [f"{template.name}->{n}" for n in names]),
-                       config.warp, **_surface_pair(template, targets, config, True),
+                       config.warp, **_surface_pair(template, targets, config),
                        prealign_scales=bbox_prealign(_extents(template),
                                                      [_extents(r) for r in targets]),
                        checkpoint_dir=checkpoint_dir, progress=progress, names=names,
@@ -556,18 +597,18 @@ def _extents(record: ShapeRecord) -> np.ndarray:
     return np.asarray(record.mesh_unit.extents, np.float64)
 
 
-def _surface_pair(source: ShapeRecord, targets: Sequence[ShapeRecord], config: LibraryConfig,
-                  shared: bool) -> dict:
-    """fit_warps' source_surface and target_surface keywords for L_cov: points on the
-    unit-cube surfaces, [Ns, 3] (shared) or [1, Ns, 3], and [K, Nt, 3]; none when the
+def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
+    """Points [Ns, 3] on a shape's unit-cube surface, for L_cov."""
+    return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
+                          orient=False)[0]
+
+
+def _surface_pair(source: ShapeRecord, targets: Sequence[ShapeRecord],
+                  config: LibraryConfig) -> dict:
+    """fit_warps' source_surface and target_surface keywords for L_cov of warps from one
+    source: points on the unit-cube surfaces, [Ns, 3] and [K, Nt, 3]; none when the
     warps do not use L_cov."""
     if config.warp.coverage_weight <= 0:
         return {}
-
-    def surface(record):
-        return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
-                              orient=False)[0]
-
-    source_surface = surface(source)
-    return {"source_surface": source_surface if shared else source_surface[None],
-            "target_surface": np.stack([surface(r) for r in targets])}
+    return {"source_surface": _surface(source, config),
+            "target_surface": np.stack([_surface(r, config) for r in targets])}
