@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Reproduces every committed benchmark in results/ on this machine, one after another.
-# Each writes results/<name>/metrics.json and config.json. Single process, single host:
-# the vmapped fits shard their stacked axis over all local devices on their own
+# Each writes results/<name>/metrics.json and config.json. One process each, except
+# bench_processes, which runs generation through launch/local.sh with 1, 2 and 4: the
+# vmapped fits shard their stacked axis over all local devices on their own
 # (jax.sharding Mesh with a "shapes" axis), so a multi-GPU host needs nothing else.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +21,7 @@ $py experiments/table_realism.py
 $py experiments/table_ablation.py
 $py experiments/table_runtime.py
 $py experiments/generate.py   # generated/hang_mug_0.zarr, the README's main command
+$py experiments/bench_processes.py   # after table_runtime: its T_sdf, T_wrp, T_plug
 $py experiments/annotate.py --library libraries/mug --preview_shape mug_00003 \
     --preview_scale 1.2 --frame 120 --port 0 --screenshot results/browser/annotate.png
 $py experiments/view.py demos/hang_mug_0 --compare generated/hang_mug_0.zarr --beside 12 \

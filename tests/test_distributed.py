@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 import zarr
 
-from shapegen_jax.errors import DistributedError, GenerationError
+from shapegen_jax.errors import DistributedError, GenerationError, MissingInputError
 from shapegen_jax.generation import shards
 from shapegen_jax.generation.shards import ShardedDataset, Unit
 from shapegen_jax.library import ShapeLibrary
 from shapegen_jax.utils import distributed
-from shapegen_jax.utils.distributed import ProcessConfig, partition, resolve
+from shapegen_jax.runs.generate import GenerateConfig, expand_demos
+from shapegen_jax.utils.distributed import ProcessConfig, ProcessGroup, partition, resolve
 
 ROOT = Path(__file__).resolve().parents[1]
 LOCAL = ROOT / "launch" / "local.sh"
@@ -119,6 +120,24 @@ def test_a_lost_peer_is_named(tmp_path, mode, reason):
     # Well before the barrier's 120 s, and without JAX's SIGABRT on process 0.
     assert time.monotonic() - began < 60
     assert not any("Check failure stack trace" in line for line in lines)
+
+
+def test_demo_globs_and_shares(tmp_path):
+    for name in ("pour_1", "hang_2", "hang_1"):
+        (tmp_path / name).mkdir()
+    found = expand_demos([str(tmp_path / "hang_*"), str(tmp_path / "hang_1"),
+                          str(tmp_path / "pour_1")])
+    assert [p.name for p in found] == ["hang_1", "hang_2", "pour_1"]
+    with pytest.raises(MissingInputError, match="matches no demo folder"):
+        expand_demos([str(tmp_path / "nope_*")])
+    config = GenerateConfig(demo=f"{tmp_path / 'hang_*'}, {tmp_path / 'pour_1'}")
+    assert config.demo_name() == "hang_1_plus_2"
+    assert GenerateConfig(share="2/3").share_of(ProcessGroup()) == (2, 3)
+    for bad in ("3/3", "1", "a/b"):
+        with pytest.raises(GenerationError, match="is not i/n"):
+            GenerateConfig(share=bad).share_of(ProcessGroup())
+    with pytest.raises(GenerationError, match="single-process runs only"):
+        GenerateConfig(share="0/2").share_of(ProcessGroup(0, 2))
 
 
 # ---------------------------------------------------------------- shards
