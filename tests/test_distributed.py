@@ -98,7 +98,7 @@ def main(argv):
         raise ConfigError("--answer: 41 is not the answer")
     distributed.barrier("never", timeout_s=120)  # process 1 never arrives
 
-cli.run(main)
+cli.run(main, multi_process=True)
 """
 
 
@@ -138,6 +138,13 @@ def test_demo_globs_and_shares(tmp_path):
             GenerateConfig(share=bad).share_of(ProcessGroup())
     with pytest.raises(GenerationError, match="single-process runs only"):
         GenerateConfig(share="0/2").share_of(ProcessGroup(0, 2))
+
+
+def test_single_process_scripts_refuse_several():
+    result = launch(2, "experiments/make_demo.py", "--quick", timeout=120)
+    assert result.returncode != 0
+    assert "make_demo.py runs as one process" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 # ---------------------------------------------------------------- shards

@@ -9,7 +9,7 @@ import pytest
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.shapes import procedural
-from shapegen_jax.shapes.procedural import kettle, mug
+from shapegen_jax.shapes.procedural import base, kettle, mug
 
 SURFACE_TOL = 5e-4      # metres: on-surface points must be this close to the mesh
 
@@ -388,3 +388,24 @@ def test_matching_seeds_filters_by_params():
         matching_seeds("kettle", 1, 0, "handle_style")
     with pytest.raises(ConfigError, match="match"):
         matching_seeds("kettle", 2, 0, "handle_style=none", max_scan=20)
+
+
+def test_cached_mesh_is_the_freshly_meshed_one(tmp_path, monkeypatch):
+    """make_shape reads its mesh from the content cache once made: the same vertices,
+    faces and part labels as the marching cubes run that made it."""
+    monkeypatch.setenv("SHAPEGEN_CACHE", str(tmp_path))
+    marched = []
+    mesh_sdf = base.mesh_sdf
+    monkeypatch.setattr(base, "mesh_sdf", lambda *a, **k: marched.append(mesh_sdf(*a, **k))
+                        or marched[-1])
+    shape = procedural.make_shape("mug", 1003)
+    again = procedural.make_shape("mug", 1003)
+    assert len(marched) == 1  # the second came from the cache
+    assert len(list((tmp_path / base.MESH_CACHE_NAMESPACE).glob("*.npz"))) == 1
+    fresh = marched[0]  # snapped in place by the build
+    for made in (shape, again):
+        np.testing.assert_array_equal(made.mesh.vertices, fresh.vertices)
+        np.testing.assert_array_equal(made.mesh.faces, fresh.faces)
+        np.testing.assert_array_equal(made.face_parts, base.label_faces(fresh, shape.model))
+    procedural.make_shape("mug", 1004)  # other params: another entry
+    assert len(marched) == 2

@@ -34,7 +34,7 @@ import json
 from pathlib import Path
 import time
 
-from shapegen_jax.demo import load_demo
+from shapegen_jax.demo import SourceDemo, load_demo
 from shapegen_jax.errors import GenerationError, MissingInputError
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.episodes import generate_episodes
@@ -42,7 +42,7 @@ from shapegen_jax.generation.figures import episode_figure
 from shapegen_jax.generation.shards import ShardedDataset, Unit, episode_count
 from shapegen_jax.generation.substitution import (AnchorSource, anchor_objects, choose_object,
                                                   resolve_shapes)
-from shapegen_jax.library import ShapeLibrary
+from shapegen_jax.library import PluggedShape, ShapeLibrary
 from shapegen_jax.runs import inputs
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.utils import distributed
@@ -107,6 +107,8 @@ class GenerateConfig(GenerationConfig):
         return workspace.cache() if self.plug_cache else None
 
 
+STATS_PREFIX = "stats_"  # <out>.parts/stats_<process>.json: each process's share of the metrics
+
 # --quick: tiny settings for tests and smoke checks (explicit flags still win).
 QUICK = {
     "num_points": 1024,
@@ -144,12 +146,12 @@ class SourceJob:
     """One source demo of a run: what its episodes substitute, and from which library.
     plugged and anchor are set by `plug_job`."""
 
-    demo: object
+    demo: SourceDemo
     library_dir: Path
     library: ShapeLibrary
     object_name: str
     indices: list[int]
-    plugged: object = None
+    plugged: PluggedShape | None = None
     anchor: AnchorSource | None = None
 
     @property
@@ -164,9 +166,9 @@ def source_jobs(config: GenerateConfig, workspace: Workspace,
                 progress: bool = True) -> list[SourceJob]:
     """The SourceJob of every --demo folder (its inputs made first if missing defaults)."""
     jobs = []
-    for folder in expand_demos(config.demo_patterns()) or [Path("")]:
-        demo, library_dir, library = substitution_inputs(config, workspace, progress,
-                                                         str(folder) if str(folder) != "." else "")
+    # No --demo: the one built-in demo of --task ("" to substitution_inputs).
+    for folder in [str(f) for f in expand_demos(config.demo_patterns())] or [""]:
+        demo, library_dir, library = substitution_inputs(config, workspace, progress, folder)
         jobs.append(SourceJob(demo, library_dir, library,
                               choose_object(demo, library.category, config.object),
                               resolve_shapes(library, config.shapes, config.include_template)))
@@ -219,6 +221,9 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
                                   state_key=config.state_key, action_mode=config.action_mode))
     if process_group.is_primary:
         dataset.open(create=True)
+        if not config.share:  # an interrupted run's reports; this run writes its own
+            for stale in dataset.parts.glob(f"{STATS_PREFIX}*.json"):
+                stale.unlink()
     distributed.barrier("generate/plan")
     dataset.open(create=False)
     finished = dataset.finished()
@@ -253,11 +258,12 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
              "seconds_load": t_loaded - began, "seconds_plug": t_plugged - t_loaded,
              "seconds_generate": time.perf_counter() - t_plugged,
              "plug_cached": all(job.plugged.cached for job in needed)}
-    (dataset.parts / f"process_{pid}.json").write_text(json.dumps(share) + "\n")
+    (dataset.parts / f"{STATS_PREFIX}{pid}.json").write_text(json.dumps(share) + "\n")
     distributed.barrier("generate/episodes")
     if not process_group.is_primary or config.share:
         return share
-    shares = [json.loads(p.read_text()) for p in sorted(dataset.parts.glob("process_*.json"))]
+    shares = [json.loads(p.read_text())
+              for p in sorted(dataset.parts.glob(f"{STATS_PREFIX}*.json"))]
     t_merge = time.perf_counter()
     merged = dataset.merge(append=config.append)
     seconds_merge = time.perf_counter() - t_merge

@@ -47,7 +47,7 @@ class TrainLibraryConfig:
     out: str = ""  # library directory; "": <workdir>/libraries/<category>.
     out_dir: str = ""  # metrics, config and figure; "": <workdir>/results/train_library_<category>.
     checkpoint_dir: str = ""  # orbax checkpoints of the fits (resumable); "": <out>.ckpt.
-    figure_points: int = 3000  # template points drawn in the correspondence figure.
+    figure_points: int = 3000  # template points drawn in the correspondence figure; 0: no figure.
 
     def library_dir(self, workspace: Workspace) -> Path:
         return Path(self.out) if self.out else workspace.library(self.category)
@@ -130,8 +130,10 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
                 "seconds_total": seconds_total}
     path = library.save(library_dir)
 
-    figure = correspondence_figure(library, config.figure_points, out_dir / "library.png",
-                                   seed=config.seed)
+    figure = None
+    if config.figure_points:
+        figure = correspondence_figure(library, config.figure_points, out_dir / "library.png",
+                                       seed=config.seed)
     num_warps = library.timings["num_warps"]
     metrics = {
         "category": library.category,
@@ -146,7 +148,7 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
         "warps": {name: {k: v for k, v in fit.items() if k.startswith("warp_final")}
                   for name, fit in zip(library.names[1:], library.fit_metrics[1:])},
         "library": str(path),
-        "figure": figure.name,
+        "figure": figure.name if figure else None,
     }
     save_json(metrics, out_dir / "metrics.json")
     return metrics

@@ -18,7 +18,10 @@ Everything else lives here:
     devices by default) with `shard_map`, so each device trains its own slice of models
     with no communication; K is padded up to a multiple of the device count with copies
     of the last model, which are dropped at the end. Checkpoints hold the unpadded
-    state, so a run may resume on a different number of devices;
+    state, so a run may resume on a different number of devices. A mesh over several
+    processes' devices (`global_shapes_mesh`, in a jax.distributed run) makes the fit
+    one global computation: each process places the rows its devices hold and gathers
+    every model's result and losses (`to_host`);
   * resume: `TrainingCheckpointer` (orbax), under the caller's run fingerprint;
   * progress: one callback, `on_chunk(step, total, losses)`, by default a tqdm bar;
   * compilation: every jitted function is cached with `functools.lru_cache` on hashable

@@ -1,5 +1,5 @@
 """One content-hash cache for everything a run may reuse: GT SDF samples, plugged warps
-W_a0, evaluation libraries, replay verdicts.
+W_a0, evaluation libraries, replay verdicts, procedural meshes.
 
 An entry lives at <root>/<namespace>/<key>, where key is a hash of everything the
 entry depends on (`content_key`), so a changed input is a different entry and a stale

@@ -136,6 +136,11 @@ def resolve(config: ProcessConfig) -> tuple[str, int, int] | None:
     return coordinator, num, pid
 
 
+def several(config: ProcessConfig) -> bool:
+    """Whether `config` (or the environment, or the cluster) asks for several processes."""
+    return resolve(config) is not None or (config.cluster == "auto" and _cluster_job())
+
+
 def setup(config: ProcessConfig = ProcessConfig()) -> ProcessGroup:
     """Joins the run described by `config` (module docstring). Must come before any JAX
     computation. Returns the group, also kept for `group()`."""

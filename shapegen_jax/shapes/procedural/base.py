@@ -9,6 +9,8 @@ metadata; `assemble_shape` meshes the union and returns a `ProceduralShape`.
 from __future__ import annotations
 
 import dataclasses
+import functools
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -18,6 +20,9 @@ from skimage import measure
 from shapegen_jax.errors import ConfigError, ShapeGenError
 from shapegen_jax.shapes.procedural import _sdf_primitives as prim
 from shapegen_jax.shapes.procedural._sdf_primitives import Culled, smooth_min
+from shapegen_jax.utils.cache import ContentCache, code_digest, content_key
+
+MESH_CACHE_NAMESPACE = "procedural_meshes"  # <cache root>/procedural_meshes/<key>.npz
 
 # A point counts as on the surface when the analytic SDF there is below this (metres).
 SURFACE_TOLERANCE = 1e-5
@@ -368,6 +373,34 @@ def check_mesh(mesh: trimesh.Trimesh, name: str) -> None:
             f"winding_consistent={mesh.is_winding_consistent}, volume={volume:.3g})")
 
 
+def _meshed(model: SDFModel, voxel: float, name: str, category: str,
+            params: dict) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """The checked mesh of the model and its faces' parts [F], from the content cache
+    (<cache root>/procedural_meshes/) when this family's code made it before with
+    these params: marching cubes and labelling take about a second per shape, and the
+    libraries, tests and tables make the same shapes over and over."""
+    def build(path: Path) -> None:
+        lo = np.min([p.bounds[0] for p in model.parts], axis=0)
+        hi = np.max([p.bounds[1] for p in model.parts], axis=0)
+        mesh = mesh_sdf(model.sdf, lo, hi, voxel, inside_overshoot=model.blend_radius / 4.0)
+        snap_vertices(mesh, model.sdf, max_step=0.5 * voxel)
+        check_mesh(mesh, name)
+        np.savez(path, vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces),
+                 face_parts=label_faces(mesh, model))
+
+    key = content_key(_family_code(), category, params, voxel)
+    path, _ = ContentCache(None, MESH_CACHE_NAMESPACE).file(key, ".npz", build)
+    with np.load(path) as data:
+        mesh = trimesh.Trimesh(data["vertices"], data["faces"], process=False)
+        return mesh, data["face_parts"]
+
+
+@functools.cache
+def _family_code() -> str:
+    """A hash of the procedural package's source: a changed family is a new cache key."""
+    return code_digest("shapegen_jax.shapes.procedural")
+
+
 def assemble_shape(*, name: str, category: str, seed: int | None, params: dict,
                    model: SDFModel, voxel: float, keypoints: dict[str, np.ndarray],
                    on_surface_keypoints: tuple[str, ...], metadata: dict) -> ProceduralShape:
@@ -376,11 +409,7 @@ def assemble_shape(*, name: str, category: str, seed: int | None, params: dict,
     On-surface keypoints are projected onto the analytic zero set here, so families can
     give them approximately.
     """
-    lo = np.min([p.bounds[0] for p in model.parts], axis=0)
-    hi = np.max([p.bounds[1] for p in model.parts], axis=0)
-    mesh = mesh_sdf(model.sdf, lo, hi, voxel, inside_overshoot=model.blend_radius / 4.0)
-    snap_vertices(mesh, model.sdf, max_step=0.5 * voxel)
-    check_mesh(mesh, name)
+    mesh, face_parts = _meshed(model, voxel, name, category, params)
     names = list(on_surface_keypoints)
     projected = model.project(np.stack([keypoints[k] for k in names]), iterations=16)
     off = np.abs(model.sdf(projected)) >= SURFACE_TOLERANCE
@@ -392,7 +421,7 @@ def assemble_shape(*, name: str, category: str, seed: int | None, params: dict,
         keypoints[k] = point
     return ProceduralShape(
         name=name, category=category, seed=seed, params=dict(params), mesh=mesh,
-        face_parts=label_faces(mesh, model), part_names=tuple(p.name for p in model.parts),
+        face_parts=face_parts, part_names=tuple(p.name for p in model.parts),
         keypoints={k: np.asarray(v, float) for k, v in keypoints.items()},
         on_surface_keypoints=tuple(on_surface_keypoints), metadata=metadata, model=model)
 
