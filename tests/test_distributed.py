@@ -232,10 +232,11 @@ def test_shards_append_merge_is_idempotent(tmp_path, monkeypatch):
 # Tiny library settings. Batches stay at 256 samples: with larger ones XLA's CPU kernels
 # round differently with 2 devices per process than with 4 (about 1e-7, measured), and
 # this test asks for bitwise equality.
-LIBRARY_FLAGS = ("--quick", "--num_shapes=4", "--figure_points=100",
+LIBRARY_FLAGS = ("--quick", "--num_shapes=4", "--figure_points=0",
                  "--library_sdf_batch_size=256", "--library_warp_batch_size=256",
                  "--library_sdf_steps=20", "--library_warp_steps=10",
-                 "--library_samples_num_surface=8000")
+                 "--library_samples_num_surface=8000", "--library_sdf_model_num_levels=4",
+                 "--library_warp_model_hidden_size=8")
 
 
 @pytest.fixture(scope="module")
