@@ -118,6 +118,8 @@ def same_episodes(a: Path, b: Path) -> bool:
 
 def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
         progress: bool = True) -> dict:
+    """Runs the generation with each process count, checks the cost model against them,
+    predicts the scale-out; writes metrics.json, config.json and processes.png."""
     out_dir = config.results_dir(workspace)
     out_dir.mkdir(parents=True, exist_ok=True)
     save_config(config, workspace, out_dir)
