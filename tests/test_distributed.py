@@ -20,6 +20,7 @@ from shapegen_jax.generation import shards
 from shapegen_jax.generation.shards import ShardedDataset, Unit
 from shapegen_jax.library import ShapeLibrary
 from shapegen_jax.utils import distributed
+from shapegen_jax.utils.cache import CACHE_ENV_VAR
 from shapegen_jax.runs.generate import GenerateConfig, expand_demos
 from shapegen_jax.utils.distributed import ProcessConfig, ProcessGroup, partition, resolve
 
@@ -277,17 +278,45 @@ def _shard_episodes(parts: Path) -> int:
     return total
 
 
-def test_generation_two_processes_survive_a_kill_and_equal_one(two_process_runs):
+# bench_processes --quick's generation, so the kill test below can compare with its
+# 1-process dataset.
+GENERATION_FLAGS = ("--quick", "--figure=false", "--shapes=1,2", "--max_frames=12",
+                    "--scales=0.8,1.2", "--num_points=1024")
+
+
+@pytest.fixture(scope="module")
+def bench_run(two_process_runs):
+    """bench_processes --quick (1 and 2 processes) in the 2-process library's workdir."""
     root, runs = two_process_runs
-    workdir = runs[2]
-    common = ("experiments/generate.py", "--quick", f"--workdir={workdir}", "--figure=false",
-              "--shapes=1,2", "--max_frames=12")
-    env = dict(SHAPEGEN_CACHE=str(root / "cache"))
-    one_zarr = root / "gen_1.zarr"
-    result = launch(1, *common, f"--out={one_zarr}", f"--out_dir={root / 'res_1'}", **env)
-    assert result.returncode == 0, result.stderr[-3000:]
-    one = zarr.open_group(str(one_zarr), mode="r")
-    assert len(one.attrs["episodes"]) == 4  # 2 shapes x 2 quick scales
+    environment = {k: v for k, v in os.environ.items() if k not in ENV_NAMES}
+    environment[CACHE_ENV_VAR] = str(root / "cache")
+    done = subprocess.run([sys.executable, "experiments/bench_processes.py", "--quick",
+                           f"--workdir={runs[2]}", f"--out_dir={root / 'bench'}",
+                           "--keep_zarr"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600, env=environment)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads((root / "bench" / "metrics.json").read_text()), root / "bench"
+
+
+def test_bench_processes_quick(bench_run):
+    metrics, folder = bench_run
+    assert set(metrics["processes"]) == {"1", "2"} and metrics["episodes"] == 4
+    two = metrics["processes"]["2"]
+    assert two["same_episodes_as_baseline"] and two["speedup"] > 0
+    assert sum(p["episodes"] for p in two["per_process"]) == 4
+    assert two["predicted"]["seconds_generate"] > 0 and metrics["library"] is None
+    for name, rows in metrics["scale"]["predictions"].items():
+        totals = [row["total_s"] for row in rows]
+        assert totals == sorted(totals, reverse=True), name  # more hosts, less time
+    assert (folder / "processes.png").stat().st_size > 5000
+
+
+def test_generation_two_processes_survive_a_kill_and_equal_one(two_process_runs, bench_run):
+    root, runs = two_process_runs
+    common = ("experiments/generate.py", f"--workdir={runs[2]}", *GENERATION_FLAGS)
+    env = {CACHE_ENV_VAR: str(root / "cache")}
+    one = zarr.open_group(str(bench_run[1] / "scratch" / "processes_1.zarr"), mode="r")
+    assert len(one.attrs["episodes"]) == 4  # 2 shapes x 2 scales
 
     # Two processes, both killed once a shard holds a finished episode, then rerun.
     out = root / "gen_2.zarr"

@@ -114,7 +114,8 @@ class ShapeLibrary:
       warp_params: stacked warp params [num_shapes, ...]; slot 0 is unused.
       fit_metrics: per-shape dicts (final losses, seconds).
       seed: the run seed; each shape's key folds in a hash of its name (`shape_key`).
-      timings: seconds of the last build (seconds_sdf, seconds_warps, num_warps).
+      timings: seconds of the last build (seconds_sdf, GT samples included;
+        seconds_samples; seconds_warps; num_warps).
     """
 
     category: str
@@ -184,6 +185,7 @@ class ShapeLibrary:
                    sdf_params=sdf_params, warp_params=_concat([identity, warp_params]),
                    fit_metrics=metrics, seed=seed,
                    timings={"seconds_sdf": seconds_sdf, "seconds_warps": seconds_warps,
+                            "seconds_samples": sum(m["samples_seconds"] for m in sdf_metrics),
                             "num_warps": len(records) - 1})
 
     def add_shape(self, mesh: ShapeLike, name: str | None = None, progress: bool = True,
@@ -560,14 +562,20 @@ def _fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed:
                     checkpoint_dir: Path | None, progress: bool,
                     sample_cache: Path | str | None = None,
                     mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
-    """Fits the SDFs of `records` in one vmapped run. Returns stacked params, metrics."""
+    """Fits the SDFs of `records` in one vmapped run. Returns stacked params, metrics
+    (per shape: the fit's final loss, and its share of the fit's and the GT samples'
+    seconds)."""
+    began = time.perf_counter()
     samples = _fit_samples(records, config.samples, sample_cache, mesh)
+    seconds_samples = time.perf_counter() - began
     data = stack_samples([s.points for s in samples], [s.sdf for s in samples])
     result = fit_sdfs(data, _stack_keys(seed, [r.name for r in records]), config.sdf,
                       checkpoint_dir=checkpoint_dir, progress=progress,
                       names=[r.name for r in records], mesh=mesh)
     metrics = [{"sdf_final_loss": float(result.losses[k, -1]),
-                "sdf_seconds": result.seconds / len(records)} for k in range(len(records))]
+                "sdf_seconds": result.seconds / len(records),
+                "samples_seconds": seconds_samples / len(records)}
+               for k in range(len(records))]
     return result.params, metrics
 
 

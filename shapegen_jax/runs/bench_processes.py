@@ -8,7 +8,9 @@ appendix's scales) as `launch/local.sh N python experiments/generate.py ...` for
 in --processes, one after the other on this machine, and reports for each: frames/s over
 the generation phase (the slowest process's), end-to-end wall time, the merge, and
 whether the dataset equals the 1-process one. W_a0 is plugged once beforehand, so no
-run trains it.
+run trains it. Then a library of --library_shapes shapes is built with each N from
+empty caches (short fits of --library_steps steps), to check the model's library
+split: the GT samples divide over the processes, the fits do not shrink.
 
 From the 1-process run's costs (and T_sdf, T_wrp from results/table_runtime) the cost
 model (evaluation/cost_model.py) predicts each N's run, to check against the measured
@@ -37,8 +39,10 @@ from shapegen_jax.runs import generate
 from shapegen_jax.runs.generate import GenerateConfig
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes.sample_cache import training_samples
+from shapegen_jax.utils.cache import CACHE_ENV_VAR
 from shapegen_jax.utils.config_flags import save_json, to_dict
 from shapegen_jax.utils.device import device_description
+from shapegen_jax.utils.xla_cache import cache_dir as xla_cache_dir
 from shapegen_jax.visualization.figures import plt, save_figure
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -58,7 +62,9 @@ class BenchProcessesConfig:
     scale_per_demo: int = 15  # cost model: demos generated per source demo (the paper's 15).
     scale_frames: int = 300  # cost model: frames per generated demo.
     scale_hosts: tuple[int, ...] = (1, 2, 4, 16, 64)  # cost model: host counts.
-    timeout: int = 1800  # seconds each generation run may take.
+    library_shapes: int = 8  # library check: shapes besides the template, built with each process count (0: skip).
+    library_steps: int = 20  # library check: SDF and warp fit steps (few: the check is about the host-side split).
+    timeout: int = 1800  # seconds each generation or library run may take.
 
     def results_dir(self, workspace: Workspace) -> Path:
         return Path(self.out_dir) if self.out_dir else workspace.results("bench_processes")
@@ -67,8 +73,10 @@ class BenchProcessesConfig:
 QUICK = {
     "processes": (1, 2),
     "generate.num_points": 1024,
-    "generate.max_frames": 40,
+    "generate.max_frames": 12,
     "generate.scales": (0.8, 1.2),
+    "generate.shapes": ("1", "2"),
+    "library_shapes": 0,
 }
 
 
@@ -88,24 +96,76 @@ def generate_flags(config: GenerateConfig) -> list[str]:
     return flags
 
 
-def run_generation(num: int, config: BenchProcessesConfig, workspace: Workspace,
-                   scratch: Path) -> tuple[dict, float]:
-    """(metrics, wall seconds) of one `launch/local.sh num ... generate.py` run."""
-    out = scratch / f"processes_{num}"
-    gen = dataclasses.replace(config.generate, out=str(out) + ".zarr", out_dir=str(out))
+def launch(num: int, script: str, flags: list[str], config: BenchProcessesConfig,
+           workspace: Workspace, metrics_dir: Path,
+           cache_root: Path | None = None) -> tuple[dict, float]:
+    """(metrics, wall seconds) of one `launch/local.sh num python experiments/<script>`
+    run in `workspace` that writes metrics_dir/metrics.json; cache_root: the default
+    content-cache root ($SHAPEGEN_CACHE) of the run, None: this process's."""
+    env = dict(os.environ)
+    if cache_root is not None:  # the compiled programs stay in the checkout's cache
+        env.update({CACHE_ENV_VAR: str(cache_root),
+                    "JAX_COMPILATION_CACHE_DIR": str(xla_cache_dir())})
     command = ["bash", str(ROOT / "launch" / "local.sh"), str(num), sys.executable,
-               str(ROOT / "experiments" / "generate.py"), f"--workdir={workspace.root}",
-               *generate_flags(gen)]
+               str(ROOT / "experiments" / script), f"--workdir={workspace.root}", *flags]
     if workspace.quick:
         command.append("--quick")
     print(f"{num} process{'es' if num > 1 else ''}: {' '.join(command[2:])}", flush=True)
     began = time.perf_counter()
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True,
-                          timeout=config.timeout)
+                          timeout=config.timeout, env=env)
     wall = time.perf_counter() - began
     if done.returncode != 0:
-        raise RuntimeError(f"generation with {num} processes failed:\n{done.stderr[-3000:]}")
-    return json.loads((out / "metrics.json").read_text()), wall
+        raise RuntimeError(f"{script} with {num} processes failed:\n{done.stderr[-3000:]}")
+    return json.loads((metrics_dir / "metrics.json").read_text()), wall
+
+
+def run_generation(num: int, config: BenchProcessesConfig, workspace: Workspace,
+                   scratch: Path) -> tuple[dict, float]:
+    """(metrics, wall seconds) of the generation with `num` processes."""
+    out = scratch / f"processes_{num}"
+    gen = dataclasses.replace(config.generate, out=str(out) + ".zarr", out_dir=str(out))
+    return launch(num, "generate.py", generate_flags(gen), config, workspace, out)
+
+
+def run_library(num: int, config: BenchProcessesConfig, workspace: Workspace,
+                category: str, scratch: Path) -> tuple[dict, float]:
+    """(metrics, wall seconds) of a library build with `num` processes, in a workdir of
+    its own whose caches start empty, so the meshes and GT samples are made (and
+    split) in the run."""
+    out = scratch / f"library_{num}"
+    flags = [f"--category={category}", f"--num_shapes={config.library_shapes}",
+             f"--library_sdf_steps={config.library_steps}",
+             f"--library_warp_steps={config.library_steps}", "--figure_points=0",
+             f"--out={out / 'library'}", f"--out_dir={out / 'results'}"]
+    return launch(num, "train_library.py", flags, config,
+                  dataclasses.replace(workspace, root=str(out)), out / "results",
+                  cache_root=out / "cache")
+
+
+def library_check(config: BenchProcessesConfig, workspace: Workspace, category: str,
+                  scratch: Path) -> dict | None:
+    """Library builds with each process count against the cost model's split: the GT
+    samples divide over the processes (and share the cores), the fits do not shrink."""
+    if config.library_shapes <= 0:
+        return None
+    runs = {num: run_library(num, config, workspace, category, scratch)
+            for num in config.processes}
+    base, base_wall = runs[config.processes[0]]
+    cores = os.cpu_count() or 1
+    rest = base_wall - base["seconds_samples"]
+    shapes = config.library_shapes + 1
+    out = {}
+    for num, (metrics, wall) in runs.items():
+        # Round-robin: the process with the most shapes sets the samples' time.
+        share = -(-shapes // num) / shapes
+        samples = base["seconds_samples"] * share * max(1.0, num / cores)
+        out[str(num)] = {"wall_s": wall, "seconds_samples": metrics["seconds_samples"],
+                         "seconds_total": metrics["seconds_total"],
+                         "predicted_seconds_samples": samples,
+                         "predicted_wall_s": rest + samples,
+                         "prediction_error_wall": (rest + samples) / wall - 1}
+    return {"shapes": shapes, "fit_steps": config.library_steps, "processes": out}
 
 
 def same_episodes(a: Path, b: Path) -> bool:
@@ -141,6 +201,7 @@ def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
     for num in config.processes:
         metrics, wall = run_generation(num, config, workspace, scratch)
         runs[num] = {"wall_s": wall, "metrics": metrics}
+    library_runs = library_check(config, workspace, jobs[0].library.category, scratch)
     base = runs[config.processes[0]]
     base_zarr = Path(base["metrics"]["zarr"])
     episode_frames = [e["frames"] for e in base["metrics"]["per_episode"]]
@@ -191,6 +252,7 @@ def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
         "num_points": config.generate.num_points,
         "processes": per_processes,
         "speedup_2_processes": per_processes.get("2", {}).get("speedup"),
+        "library": library_runs,
         "unit_costs": {"this_machine": dataclasses.asdict(ours),
                        PAPER_DEVICE: dataclasses.asdict(paper),
                        "t_sdf_t_wrp_t_plug_from": str(RUNTIME_METRICS) if runtime else None,

@@ -23,8 +23,10 @@ from shapegen_jax.library.library import LibraryConfig, ShapeLibrary
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes.samplers import sample_surface
 from shapegen_jax.training.loop import global_shapes_mesh
-from shapegen_jax.shapes.sources import resolve_shapes
+from shapegen_jax.shapes import procedural
+from shapegen_jax.shapes.sources import matching_seeds, resolve_shapes
 from shapegen_jax.utils.config_flags import save_json
+from shapegen_jax.utils import distributed
 from shapegen_jax.utils.distributed import ProcessGroup
 from shapegen_jax.visualization.figures import point_sets_figure
 
@@ -92,8 +94,12 @@ def library_records(category: str, num_shapes: int, first_seed: int = 0, where: 
     params match `where` ("auto": DEFAULT_WHERE of the category), or mesh_options'
     mesh_dir files."""
     return resolve_shapes(category, num_shapes, first_seed=first_seed,
-                          where=DEFAULT_WHERE.get(category, "") if where == "auto" else where,
-                          **mesh_options)
+                          where=_where(category, where), **mesh_options)
+
+
+def _where(category: str, where: str) -> str:
+    """The params filter `where` stands for ("auto": the category's DEFAULT_WHERE)."""
+    return DEFAULT_WHERE.get(category, "") if where == "auto" else where
 
 
 def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
@@ -108,6 +114,14 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
     if process_group.is_primary:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(config, workspace, out_dir)
+    if process_group.multi and not config.mesh_dir:
+        # Meshing is host-side work too: each process makes its share of the procedural
+        # meshes into the mesh cache, then every process reads them all back.
+        seeds = matching_seeds(config.category, config.num_shapes + 1, config.first_seed,
+                               _where(config.category, config.where))
+        for seed in distributed.partition(seeds):
+            procedural.make_shape(config.category, seed)
+        distributed.barrier("train_library/meshes")
     records = library_records(config.category, config.num_shapes + 1, config.first_seed,
                               config.where, mesh_dir=config.mesh_dir, up_axis=config.up_axis,
                               front_axis=config.front_axis or None,
@@ -141,6 +155,7 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
         "template": library.names[0],
         "seconds_total": seconds_total,
         "seconds_sdf": library.timings["seconds_sdf"],
+        "seconds_samples": library.timings["seconds_samples"],
         "seconds_warps": library.timings["seconds_warps"],
         "seconds_per_warp": library.timings["seconds_warps"] / num_warps,
         "num_processes": process_group.num_processes,
