@@ -258,11 +258,12 @@ class ScaleCosts:
     host, for predicting multi-host runs (`predict_scale`)."""
 
     t_samples: float  # ground-truth SDF samples of one shape, one process (host CPU).
+    samples_host_speedup: float  # a host's sample rate with all its processes / one process's (open3d already threads).
     t_sdf: float  # one neural SDF, per shape of the host's vmapped fit.
     t_wrp: float  # one library warp W_0j, per warp of the host's vmapped fit.
     t_plug: float  # plugging one scan S_a: its samples and W_a0.
     fps_process: float  # generated frames per second of one process.
-    host_speedup: float  # a host's frames/s (and sample rate) with all its processes / one process's.
+    host_speedup: float  # a host's frames/s with all its processes / one process's.
     t_merge_frame: float  # merging one generated frame into the dataset (process 0, serial).
 
 
@@ -273,7 +274,8 @@ def predict_scale(costs: ScaleCosts, n_shapes: int, n_demos: int, per_demo: int,
     stage splits evenly over the hosts (the fits have no communication, the processes
     of a host share its cores), except the merge, which process 0 does alone."""
     host_rate = costs.host_speedup
-    library = n_shapes * (costs.t_samples / host_rate + costs.t_sdf + costs.t_wrp) / hosts
+    library = n_shapes * (costs.t_samples / costs.samples_host_speedup + costs.t_sdf
+                          + costs.t_wrp) / hosts
     plugs = math.ceil(n_demos / hosts) * costs.t_plug
     frames = n_demos * per_demo * frames_per_demo
     generation = frames / (hosts * costs.fps_process * host_rate)
@@ -283,17 +285,25 @@ def predict_scale(costs: ScaleCosts, n_shapes: int, n_demos: int, per_demo: int,
             "total_s": library + plugs + generation + merge}
 
 
+def contention(processes: int, cores: int, cores_per_process: float = 1.0) -> float:
+    """How much slower each of `processes` processes runs when each would keep
+    cores_per_process cores busy alone: 1 until they fill the host's cores, then in
+    proportion."""
+    return max(1.0, processes * cores_per_process / cores)
+
+
 def predict_local_generation(episode_frames: Sequence[int], processes: int, cores: int,
                              s_per_frame: float, startup_s: float,
                              t_merge_frame: float) -> dict:
     """Predicted seconds of one generation run of `processes` processes on a host of
     `cores` cores, from one process's measured costs: the round-robin share with the most
     frames sets the generation time, processes beyond the cores slow each other down in
-    proportion, and process 0 merges every frame at the end."""
-    contention = max(1.0, processes / cores)
+    proportion (a generating process keeps about one core busy: FPS), and process 0
+    merges every frame at the end."""
+    slowdown = contention(processes, cores)
     slowest = max(sum(episode_frames[p::processes]) for p in range(processes))
-    generate = slowest * s_per_frame * contention
+    generate = slowest * s_per_frame * slowdown
     merge = sum(episode_frames) * t_merge_frame
     return {"seconds_generate": generate, "seconds_merge": merge,
-            "wall_s": startup_s * contention + generate + merge,
+            "wall_s": startup_s * slowdown + generate + merge,
             "fps": sum(episode_frames) / generate}

@@ -34,7 +34,8 @@ import numpy as np
 import zarr
 
 from shapegen_jax.evaluation.cost_model import (PAPER_A6000, PAPER_DEVICE, ScaleCosts,
-                                                predict_local_generation, predict_scale)
+                                                contention, predict_local_generation,
+                                                predict_scale)
 from shapegen_jax.runs import generate
 from shapegen_jax.runs.generate import GenerateConfig
 from shapegen_jax.runs.workspace import Workspace, save_config
@@ -144,9 +145,10 @@ def run_library(num: int, config: BenchProcessesConfig, workspace: Workspace,
 
 
 def library_check(config: BenchProcessesConfig, workspace: Workspace, category: str,
-                  scratch: Path) -> dict | None:
+                  scratch: Path, samples_cores: float) -> dict | None:
     """Library builds with each process count against the cost model's split: the GT
-    samples divide over the processes (and share the cores), the fits do not shrink."""
+    samples divide over the processes but share the cores (one process's sampling
+    already keeps samples_cores busy), the fits do not shrink."""
     if config.library_shapes <= 0:
         return None
     runs = {num: run_library(num, config, workspace, category, scratch)
@@ -159,7 +161,7 @@ def library_check(config: BenchProcessesConfig, workspace: Workspace, category: 
     for num, (metrics, wall) in runs.items():
         # Round-robin: the process with the most shapes sets the samples' time.
         share = -(-shapes // num) / shapes
-        samples = base["seconds_samples"] * share * max(1.0, num / cores)
+        samples = base["seconds_samples"] * share * contention(num, cores, samples_cores)
         out[str(num)] = {"wall_s": wall, "seconds_samples": metrics["seconds_samples"],
                          "seconds_total": metrics["seconds_total"],
                          "predicted_seconds_samples": samples,
@@ -190,9 +192,11 @@ def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
         generate.plug_job(job, config.generate, workspace, progress)
     library = jobs[0].library
     samples_config = dataclasses.replace(library.config.samples, use_cache=False)
-    began = time.perf_counter()
+    began, cpu = time.perf_counter(), time.process_time()
     training_samples(library.records[-1].mesh_unit, samples_config)
     t_samples = time.perf_counter() - began
+    samples_cores = (time.process_time() - cpu) / t_samples  # open3d's ray casts thread
+    cores = os.cpu_count() or 1
 
     scratch = out_dir / "scratch"
     shutil.rmtree(scratch, ignore_errors=True)
@@ -201,7 +205,8 @@ def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
     for num in config.processes:
         metrics, wall = run_generation(num, config, workspace, scratch)
         runs[num] = {"wall_s": wall, "metrics": metrics}
-    library_runs = library_check(config, workspace, jobs[0].library.category, scratch)
+    library_runs = library_check(config, workspace, jobs[0].library.category, scratch,
+                                 samples_cores)
     base = runs[config.processes[0]]
     base_zarr = Path(base["metrics"]["zarr"])
     episode_frames = [e["frames"] for e in base["metrics"]["per_episode"]]
@@ -209,7 +214,6 @@ def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
     s_per_frame = base["metrics"]["seconds_generate"] / frames
     t_merge_frame = base["metrics"]["seconds_merge"] / frames
     startup = base["wall_s"] - base["metrics"]["seconds_generate"] - base["metrics"]["seconds_merge"]
-    cores = os.cpu_count() or 1
     per_processes = {}
     for num, entry in runs.items():
         metrics = entry["metrics"]
@@ -231,15 +235,17 @@ def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
     best = max(config.processes, key=lambda n: runs[n]["metrics"]["fps"])
     host_speedup = per_processes[str(best)]["speedup"]
     runtime = json.loads(RUNTIME_METRICS.read_text()) if RUNTIME_METRICS.is_file() else None
+    samples_host_speedup = max(1.0, cores / samples_cores)
     ours = ScaleCosts(
-        t_samples=t_samples, t_sdf=runtime["t_sdf_s"] if runtime else float("nan"),
+        t_samples=t_samples, samples_host_speedup=samples_host_speedup, t_sdf=runtime["t_sdf_s"] if runtime else float("nan"),
         t_wrp=runtime["t_wrp_s"] if runtime else float("nan"),
         t_plug=runtime["t_plug_s"] if runtime else float("nan"),
         fps_process=base["metrics"]["fps"], host_speedup=host_speedup,
         t_merge_frame=t_merge_frame)
     # A6000-class hosts: the paper's fits and 15 frames/s, one process per GPU; the GT
     # samples and the merge are host CPU work, as measured here.
-    paper = ScaleCosts(t_samples=t_samples, t_sdf=PAPER_A6000.t_sdf, t_wrp=PAPER_A6000.t_wrp,
+    paper = ScaleCosts(t_samples=t_samples, samples_host_speedup=samples_host_speedup,
+                       t_sdf=PAPER_A6000.t_sdf, t_wrp=PAPER_A6000.t_wrp,
                        t_plug=PAPER_A6000.t_plug, fps_process=300 / PAPER_A6000.t_gen,
                        host_speedup=1.0, t_merge_frame=t_merge_frame)
     scale = {name: [predict_scale(costs, config.scale_shapes, config.scale_demos,
@@ -256,7 +262,8 @@ def run(config: BenchProcessesConfig, workspace: Workspace = Workspace(),
         "unit_costs": {"this_machine": dataclasses.asdict(ours),
                        PAPER_DEVICE: dataclasses.asdict(paper),
                        "t_sdf_t_wrp_t_plug_from": str(RUNTIME_METRICS) if runtime else None,
-                       "startup_s": startup, "s_per_frame": s_per_frame},
+                       "startup_s": startup, "s_per_frame": s_per_frame,
+                       "samples_cores_busy": samples_cores},
         "scale": {"shapes": config.scale_shapes, "source_demos": config.scale_demos,
                   "per_demo": config.scale_per_demo, "frames": config.scale_frames,
                   "predictions": scale},
