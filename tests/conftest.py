@@ -42,14 +42,3 @@ def run_on_four_devices(tmp_path):
         assert done.returncode == 0, done.stderr[-3000:]
         return np.load(out)
     return run
-
-
-# The longest files first. Whole files go to the workers (--dist loadfile) in collection
-# order, so a long file collected late runs on alone after the others have finished.
-LONGEST_FIRST = ("test_tables.py", "test_distributed.py", "test_correspondence.py",
-                 "test_generation.py", "test_table_runtime.py", "test_experiments.py")
-
-
-def pytest_collection_modifyitems(items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).name, len(rank)))
