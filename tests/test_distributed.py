@@ -17,7 +17,7 @@ import zarr
 
 from shapegen_jax.errors import DistributedError, GenerationError, MissingInputError
 from shapegen_jax.generation import shards
-from shapegen_jax.generation.shards import ShardedDataset, Unit
+from shapegen_jax.generation.shards import ShardedDataset, Unit, episode_count
 from shapegen_jax.library import ShapeLibrary
 from shapegen_jax.utils import distributed
 from shapegen_jax.utils.cache import CACHE_ENV_VAR
@@ -272,9 +272,10 @@ def test_library_from_two_processes_is_bitwise_one_process(two_process_runs):
 def _shard_episodes(parts: Path) -> int:
     total = 0
     for shard in parts.glob("process_*.zarr"):
-        ends = shard / "meta" / "episode_ends" / ".zarray"
-        if ends.exists():
-            total += json.loads(ends.read_text())["shape"][0]
+        try:
+            total += episode_count(shard)
+        except (ValueError, KeyError, OSError):  # its metadata is being written right now
+            pass
     return total
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import shutil
 from typing import Sequence
 
+import numpy as np
 import zarr
 
 from shapegen_jax.errors import GenerationError
@@ -95,18 +96,16 @@ class ShardedDataset:
     def shard_paths(self) -> list[Path]:
         return sorted(self.parts.glob("process_*.zarr"))
 
-    def _shards(self) -> list[EpisodeWriter]:
-        # Opening for append cuts a partial last episode off: that is the resume.
-        return [EpisodeWriter(path, append=True, **self.writer_options)
-                for path in self.shard_paths()]
+    def _shards(self) -> list[_Shard]:
+        return [_Shard(path, self.writer_options["state_key"]) for path in self.shard_paths()]
 
     def finished(self) -> set[str]:
         """Keys of the units some shard holds completely."""
-        return {unit_of(m).key() for shard in self._shards()
-                for m in shard.episode_metadata()}
+        return {unit_of(m).key() for shard in self._shards() for m in shard.metadata}
 
     def writer(self, process_id: int) -> EpisodeWriter:
-        """Process process_id's shard, opened for appending."""
+        """Process process_id's shard, opened for appending (which cuts a partial last
+        episode off: only the owner writes to its shard)."""
         return EpisodeWriter(self.parts / f"process_{process_id}.zarr", append=True,
                              **self.writer_options)
 
@@ -115,9 +114,9 @@ class ShardedDataset:
         append: add to the episodes `out` had when the run began (plan.json records
         that count, so a merge interrupted and run again does not add twice). Returns the
         number of episodes merged; a unit no shard holds raises GenerationError."""
-        located: dict[str, tuple[EpisodeWriter, int]] = {}
+        located: dict[str, tuple[_Shard, int]] = {}
         for shard in self._shards():
-            for index, metadata in enumerate(shard.episode_metadata()):
+            for index, metadata in enumerate(shard.metadata):
                 located.setdefault(unit_of(metadata).key(), (shard, index))
         missing = [u.key() for u in self.units if u.key() not in located]
         if missing:
@@ -138,12 +137,32 @@ class ShardedDataset:
             merged = EpisodeWriter(target, **self.writer_options)
         for unit in self.units:
             shard, index = located[unit.key()]
-            merged.add_rows(*shard.read_episode(index))
+            merged.add_rows(*shard.episode(index))
         if not append:
             shutil.rmtree(self.out, ignore_errors=True)
             target.rename(self.out)
         shutil.rmtree(self.parts)
         return len(self.units)
+
+
+class _Shard:
+    """A shard read as it stands, never written: its complete episodes only (those its
+    meta/episode_ends covers; frames past the last end are a crash's partial tail)."""
+
+    def __init__(self, path: Path, state_key: str):
+        self.root = zarr.open_group(str(path), mode="r")
+        self.state_key = state_key
+        # A crash right after the store was created leaves it without its arrays.
+        self.ends = (self.root["meta/episode_ends"][:] if "meta/episode_ends" in self.root
+                     else np.zeros(0, np.int64))
+        self.metadata = list(self.root.attrs.get("episodes", []))[:len(self.ends)]
+
+    def episode(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """(points [L, N, 3], state [L, 10], action [L, 10], metadata) of episode index."""
+        start, end = (int(self.ends[index - 1]) if index else 0), int(self.ends[index])
+        data = self.root["data"]
+        return (data["point_cloud"][start:end], data[self.state_key][start:end],
+                data["action"][start:end], self.metadata[index])
 
 
 def episode_count(path: Path) -> int:

@@ -170,7 +170,7 @@ class EpisodeWriter:
     def add_rows(self, points: np.ndarray, state: np.ndarray, action: np.ndarray,
                  metadata: dict | None = None) -> None:
         """Appends one episode given as stored rows: points [L, N, 3], state and action
-        [L, 10] in this store's layout (what `read_episode` of another store returns)."""
+        [L, 10] in this store's layout (another store's rows, when merging)."""
         data = self.root["data"]
         # Point clouds first, episode_ends last: a crash in between leaves frames past
         # the last end, which the next append-open cuts off.
@@ -188,18 +188,6 @@ class EpisodeWriter:
         if num_episodes < ends.shape[0]:
             ends.resize((num_episodes,))
             self._truncate_partial()
-
-    def episode_metadata(self) -> list[dict]:
-        """The metadata of every complete episode, in order."""
-        return list(self.root.attrs.get("episodes", []))[:self.num_episodes]
-
-    def read_episode(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-        """(points [L, N, 3], state [L, 10], action [L, 10], metadata) of episode index."""
-        ends = self.root["meta/episode_ends"][:]
-        start, end = (int(ends[index - 1]) if index else 0), int(ends[index])
-        data = self.root["data"]
-        return (data["point_cloud"][start:end], data[self.state_key][start:end],
-                data["action"][start:end], self.episode_metadata()[index])
 
 
 def _jsonable(value):
