@@ -11,11 +11,11 @@ import pytest
 import zarr
 
 from shapegen_jax.errors import ConfigError, DatasetError, GenerationError
-from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view, jittered
+from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view, driven_widths, jittered
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.writer import EpisodeWriter, pose_rows, rows_to_poses
 from shapegen_jax.geometry.transforms import rot_y, rot_z
-from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
+from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig, point_features
 from shapegen_jax.policy.dataset import (ObservationConfig, action_chunks, in_points_frame,
                                          load_episodes, policy_points, read_zarr,
                                          window_indices)
@@ -87,6 +87,24 @@ def test_normalizer_round_trip_and_flat_dims():
         LinearNormalizer.from_json({"scale": [1.0]}, "ckpt")
 
 
+def test_slot_limits_give_each_chunk_slot_its_own_range():
+    """Chunks whose offsets grow with the slot: per-slot limits map every slot's own
+    range to [-1, 1] (per-dimension ones leave slot 1 a tenth of it), and round-trip."""
+    rng = np.random.default_rng(0)
+    grown = rng.uniform(-1, 1, (200, 3, 2)) * np.array([0.0, 1.0, 10.0])[None, :, None]
+    slots = LinearNormalizer.fit(grown, event_dims=2)
+    assert slots.scale.shape == (3, 2) and LinearNormalizer.fit(grown).scale.shape == (2,)
+    y = slots.normalize(grown)
+    np.testing.assert_allclose(y[:, 0], 0.0, atol=1e-7)       # slot 0: flat, shifted only
+    for slot in (1, 2):
+        np.testing.assert_allclose(np.abs(y[:, slot]).max(0), 1.0, atol=1e-2)
+    assert np.abs(LinearNormalizer.fit(grown).normalize(grown)[:, 1]).max() < 0.11
+    np.testing.assert_allclose(slots.unnormalize(y), grown, atol=1e-5)
+    again = LinearNormalizer.from_json(slots.to_json())
+    np.testing.assert_array_equal(again.scale, slots.scale)
+    assert again.dim == 2
+
+
 def write_zarr(path, lengths, num_points=64, seed=0):
     rng = np.random.default_rng(seed)
     writer = EpisodeWriter(path, num_points=num_points)
@@ -134,6 +152,25 @@ def test_fresh_policy_predicts_zero_velocity():
     pooled = FlowPolicy(dataclasses.replace(TINY_MODEL, encoder="maxpool"))
     pooled_params = jax.jit(pooled.init)(jax.random.PRNGKey(0), *args)
     assert jax.jit(pooled.apply)(pooled_params, *args).shape == (4, 10)
+
+
+def test_point_features_tell_distance_where_dp3s_first_layer_cannot():
+    """DP3's Dense + LayerNorm with a zero bias is blind to a point's distance along its
+    ray from the origin; the sinusoidal features are not, and keep xyz first."""
+    p = jnp.array([[0.3, -0.1, 0.05]])
+    dense = jax.random.normal(jax.random.PRNGKey(0), (3, 8))
+    layer_norm = lambda h: (h - h.mean(-1, keepdims=True)) / h.std(-1, keepdims=True)  # noqa: E731
+    np.testing.assert_allclose(layer_norm(p @ dense), layer_norm(1.05 * p @ dense), atol=1e-5)
+    near, far = point_features(p, 6), point_features(1.05 * p, 6)
+    assert near.shape == (1, 3 + 6 * 6)
+    np.testing.assert_array_equal(near[:, :3], p)
+    # The shortest wavelength (1/32 m) turns by 2 pi x 0.0165 / (1/32): far from equal.
+    assert float(jnp.abs(layer_norm(near @ jax.random.normal(jax.random.PRNGKey(1), (39, 8)))
+                         - layer_norm(far @ jax.random.normal(jax.random.PRNGKey(1), (39, 8))))
+                 .max()) > 0.1
+    np.testing.assert_array_equal(point_features(p, 0), p)
+    # Layout: per coordinate, its 6 sines (then the cosines); x's shortest is index 3 + 5.
+    np.testing.assert_allclose(near[0, 3 + 5], np.sin(2 * np.pi * 0.3 * 32), atol=1e-4)
 
 
 def tiny_data(seed, frames=30, num_points=16):
@@ -362,6 +399,28 @@ def test_gripper_points_frame_follows_the_end_effector(tmp_path):
     np.testing.assert_allclose(in_points_frame(points, ee, gripper), points - ee[:, None])
     with pytest.raises(ConfigError, match="points_frame: unknown 'camera'"):
         ObservationConfig(points_frame="camera")
+
+
+def test_gripper_driver_holds_wander_and_closes_in_one_motion():
+    """A width wandering within the band around the held width is held (the world would
+    take each widening as a release); a closing ramp is executed late and monotone (not
+    a creep while the arm still descends); an opening passes once past the band; band 0
+    passes the commands through."""
+    wander = np.array([[0.0093, 0.0101, 0.0089, 0.0110, 0.0098]])
+    last, narrowest = np.array([0.0092]), np.array([0.0089])
+    np.testing.assert_array_equal(driven_widths(wander, last, narrowest, 0.002), 0.0092)
+    np.testing.assert_array_equal(driven_widths(wander, last, narrowest, 0.0), wander)
+    ramp = np.array([[0.030, 0.027, 0.022, 0.016, 0.011, 0.0092]])
+    held = driven_widths(ramp, np.array([0.030]), np.array([0.0092]), 0.004)
+    # Half-way from 30 to 9.2 mm is 19.6 mm: the creep to 22 mm is held.
+    np.testing.assert_allclose(held, [[0.030, 0.030, 0.030, 0.016, 0.011, 0.011]])
+    assert np.all(np.diff(held) <= 0)
+    # A creep within the band is held even when it is the whole chunk's narrowing.
+    creep = np.array([[0.029, 0.028, 0.027]])
+    np.testing.assert_array_equal(driven_widths(creep, np.array([0.030]), np.array([0.027]),
+                                                0.004), 0.030)
+    opening = driven_widths(ramp[:, ::-1], np.array([0.0092]), np.array([0.0092]), 0.004)
+    np.testing.assert_allclose(opening, [[0.0092, 0.0092, 0.016, 0.022, 0.027, 0.027]])
 
 
 def test_jittered_reset_stays_within_its_bounds():

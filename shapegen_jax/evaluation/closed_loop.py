@@ -17,6 +17,20 @@ Acting: one jitted call for the whole batch (policy/inference.predict_chunks); t
 executed actions are the predicted rows To-1 .. To-2+n_action_steps (the row at To-1 is
 the action of the current frame: the zarr's action[t] is the pose at t+1), turned into
 poses by Gram-Schmidt on the two rotation columns (writer.rows_to_poses).
+
+Gripper driver. The world's gripper closes on any narrowing command and lets go on
+any widening one (world/replay.py: a Robotiq closing on its force limit), while a learnt
+width creeps: it starts narrowing a few frames before the arm has arrived, and wanders
+by a millimetre or two while it holds (measured: README, "Policies"). A creep during
+the last centimetres of the descent is a grasp there, and the arm then drives the mug
+into the table; a wander is a release. So the executed width changes only when the
+command is past a threshold, as a gripper driver's command filter does: it narrows
+once the command is more than `gripper_deadband` (m) below the executed width and
+below half-way between it and the narrowest width of the predicted chunk (so a closing
+is one motion, late in the policy's own ramp), and widens once the command is more
+than `gripper_deadband` above the executed width.
+The demos' openings span 20-75 mm, far beyond it. gripper_deadband 0: the commands
+are executed as predicted.
 """
 
 from __future__ import annotations
@@ -64,8 +78,9 @@ class PolicyController:
 
     def __init__(self, policy: Policy, observation: ObservationConfig,
                  generation: GenerationConfig, views: Sequence[CameraView], key: jax.Array,
-                 depth_noise: float = 0.0):
+                 depth_noise: float = 0.0, gripper_deadband: float = 0.0):
         self.policy, self.observation, self.generation = policy, observation, generation
+        self.gripper_deadband = float(gripper_deadband)
         self.views = list(views)
         self.key = key
         # Sensor noise (m, std of each valid pixel's depth): the SR-variance table's
@@ -104,7 +119,27 @@ class PolicyController:
         To, n = self.policy.obs_horizon, self.policy.n_action_steps
         executed = rows[:, To - 1:To - 1 + n]
         poses = np.stack([rows_to_poses(chunk) for chunk in executed])        # [B, n, 4, 4]
-        return poses, executed[..., -1]
+        # The state's last column is the width commanded last (pose_rows).
+        return poses, driven_widths(executed[..., -1], state[:, -1, -1],
+                                    rows[:, To - 1:, -1].min(1), self.gripper_deadband)
+
+
+def driven_widths(commands: np.ndarray, last: np.ndarray, narrowest: np.ndarray,
+                  band: float) -> np.ndarray:
+    """The widths the gripper driver executes (module docstring) for commands [B, K],
+    from the widths executed last [B], given the narrowest width of each predicted
+    chunk [B]. band 0: the commands themselves."""
+    if band <= 0:
+        return np.asarray(commands, np.float64)
+    out = np.empty(np.shape(commands), np.float64)
+    held = np.asarray(last, np.float64).copy()
+    for k in range(out.shape[1]):  # K = n_action_steps (8): a loop over chunk steps
+        command = commands[:, k]
+        narrows = (command < held - band) & (command < 0.5 * (held + narrowest))
+        widens = command > held + band
+        held = np.where(narrows | widens, command, held)
+        out[:, k] = held
+    return out
 
 
 def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: float = 1.0,
@@ -136,14 +171,16 @@ def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: floa
 def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_points: int,
                     cases: Sequence[RolloutCase], views: Sequence[CameraView],
                     shape_names: Sequence, layout_names: Sequence, key: jax.Array,
-                    depth_noise: float = 0.0) -> tuple[dict, list]:
+                    depth_noise: float = 0.0, gripper_deadband: float = 0.0
+                    ) -> tuple[dict, list]:
     """One policy on a table cell (rollout_cases' shape-major cases): (its entry, what
     each rollout observed: PolicyController.observed). The entry has success and
     total, per_instance and per_layout successes, failure reasons, every rollout's
     verdict, rollouts per second and the median inference ms per chunk (the first
     call, which compiles, left out)."""
     generation = GenerationConfig(num_points=int(stored_points))
-    controller = PolicyController(policy, observation, generation, views, key, depth_noise)
+    controller = PolicyController(policy, observation, generation, views, key, depth_noise,
+                                  gripper_deadband)
     began = time.perf_counter()
     results = run_rollouts(cases, controller, policy.obs_horizon, policy.n_action_steps)
     seconds = time.perf_counter() - began

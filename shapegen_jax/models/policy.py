@@ -42,6 +42,7 @@ class PolicyModelConfig:
     mlp_ratio: float = 4.0  # hidden width of each block's MLP / width.
     state_width: int = 64  # state MLP output, concatenated on every point token.
     encoder: str = "tokens"  # tokens (ManiFlow: a token per point) | maxpool (DP3: one per frame).
+    point_frequencies: int = 0  # sinusoidal features of each coordinate, wavelengths 1 m / 2^k, k < this (0: DP3's raw xyz).
     action_dim: int = 10  # A: the zarr's pose rows.
 
 
@@ -54,6 +55,23 @@ def timestep_embedding(t, dim: int, max_period: float = 10000.0):
     freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
     args = 1000.0 * jnp.asarray(t, jnp.float32)[..., None] * freqs
     return jnp.concatenate([jnp.cos(args), jnp.sin(args)], -1)
+
+
+def point_features(points, frequencies: int):
+    """points [..., 3] (m) -> [..., 3 + 6 * frequencies]: xyz and, per coordinate,
+    sin and cos at wavelengths 1 m, 1/2 m, ... 1/2^(frequencies-1) m.
+
+    Why: DP3's first layer is Dense then LayerNorm, and with its zero-initialised bias
+    LN(W p) = LN(W (a p)) for every a > 0, so at the start a point's features say only
+    its direction from the base origin, not its distance; the rim of a mug 1 cm further
+    away looks the same. Sinusoids of the coordinates are not scale-invariant, and their
+    short wavelengths resolve millimetres (NeRF's positional encoding)."""
+    if frequencies <= 0:
+        return points
+    scales = 2.0 * math.pi * 2.0 ** jnp.arange(frequencies, dtype=jnp.float32)  # [F]
+    angles = points[..., :, None] * scales                                       # [..., 3, F]
+    flat = angles.reshape(points.shape[:-1] + (3 * frequencies,))
+    return jnp.concatenate([points, jnp.sin(flat), jnp.cos(flat)], -1)
 
 
 class TimeEmbedding(nn.Module):
@@ -74,7 +92,7 @@ class PointEncoder(nn.Module):
 
     @nn.compact
     def __call__(self, points, state):
-        h = points
+        h = point_features(points, self.config.point_frequencies)
         for features in (32, 64, 128):
             h = nn.relu(nn.LayerNorm()(nn.Dense(features)(h)))            # [To, N, 128]
         if self.config.encoder == "maxpool":

@@ -59,7 +59,8 @@ def prepared(member: Member, fit: PolicyFitConfig
     state, action = episodes.state[:frames], episodes.action[:frames]
     windows = window_indices(member.train_ends, fit.horizon, fit.pad_before, fit.pad_after)
     chunks = action_chunks(action, state, windows, fit.obs_horizon, fit.action_frame)
-    state_norm, action_norm = LinearNormalizer.fit(state), LinearNormalizer.fit(chunks)
+    state_norm = LinearNormalizer.fit(state)
+    action_norm = LinearNormalizer.fit(chunks, event_dims=2 if fit.slot_limits else 1)
     data = PolicyData(points=episodes.points[:frames], state=state_norm.normalize(state),
                       windows=windows, chunks=action_norm.normalize(chunks))
     return data, state_norm, action_norm

@@ -111,9 +111,13 @@ def load_policy(folder: Path, inference_steps: int | None = None,
     shapes = [np.shape(leaf) for leaf in jax.tree_util.tree_leaves(params)]
     if shapes != [leaf.shape for leaf in jax.tree_util.tree_leaves(template)]:
         raise DatasetError(f"{folder / PARAMS_FILE}: weight shapes differ from {path}'s model")
+    action_normalizer = LinearNormalizer.from_json(record["action_normalizer"], str(path))
+    if action_normalizer.scale.shape not in ((model.action_dim,), (Tp, model.action_dim)):
+        raise DatasetError(f"{path}: action_normalizer: shape {list(action_normalizer.scale.shape)}"
+                           f", expected [{model.action_dim}] or [{Tp}, {model.action_dim}]")
     policy = Policy(model=model, params=params,
                     state_normalizer=LinearNormalizer.from_json(record["state_normalizer"], str(path)),
-                    action_normalizer=LinearNormalizer.from_json(record["action_normalizer"], str(path)),
+                    action_normalizer=action_normalizer,
                     obs_horizon=To, horizon=Tp, n_action_steps=int(record["n_action_steps"]),
                     num_points=observation.num_points,
                     inference_steps=int(inference_steps or record["inference_steps"]),

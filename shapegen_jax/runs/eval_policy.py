@@ -47,6 +47,7 @@ class EvalPolicyConfig:
     max_steps_factor: float = 1.5  # rollout length / source demo length.
     inference_steps: int = 0  # Euler steps per chunk; 0: the policy's own.
     seed: int = 0  # sampling noise of the policies.
+    gripper_deadband: float = 0.005  # m, the gripper driver (evaluation/closed_loop.py); 0: the predicted widths as they are.
     out_dir: str = ""  # "": <workdir>/results/eval_policy_<task>.
 
     def policy_dir(self, workspace: Workspace) -> Path:
@@ -91,7 +92,7 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
         entry, observed = evaluate_policy(
             policy, observation, int(policy_record(folder).get("stored_points", 8192)), cases,
             views, [s.seed for s in shapes], [d.name for d in demos],
-            jax.random.PRNGKey(config.seed))
+            jax.random.PRNGKey(config.seed), gripper_deadband=config.gripper_deadband)
         metrics["policies"][folder.name] = entry
         write_rollouts(out / f"rollouts_{folder.name}.zarr", observed, entry, str(folder))
         if progress:

@@ -50,13 +50,17 @@ POLICIES = ("source", "shapegen")
 
 # The CPU budget (README, "Policies"): DP3's global max-pool encoder and a 2 x 64 DiTX
 # with 128 points train at about 55 ms per step per policy on 2 cores (a population of
-# 4), so 16 policies (4 tasks x 2 data x 2 seeds) of 2400 steps take about 35 minutes;
-# the rate is 1e-3 (ManiFlow's 1e-4 needs its many more steps). Relative action chunks
-# (the fit's default). The paper's size is models/policy.PAPER_SIZE.
+# 4), so 16 policies (4 tasks x 2 data x 2 seeds) of 2400 steps take about 35 minutes.
+# Measured on hang_mug's source demos (open-loop EE error of the executed rows on the
+# training windows, 2400 steps): sinusoidal point features 12.7 -> 9.0 mm, per-slot
+# action limits -> 6.7 mm, the rate 1e-3 -> 3e-3 -> 6e-3: 3.9 and 3.1 mm (ManiFlow's
+# 1e-4 needs its many more steps). Relative action chunks (the fit's default). The
+# paper's size is models/policy.PAPER_SIZE.
 TABLE_FIT = PolicyFitConfig(
-    steps=2400, steps_per_call=100, checkpoint_every=600, batch_size=64, learning_rate=1e-3,
-    warmup_steps=200,
-    model=PolicyModelConfig(width=64, depth=2, heads=4, state_width=32, encoder="maxpool"))
+    steps=2400, steps_per_call=100, checkpoint_every=600, batch_size=64, learning_rate=6e-3,
+    warmup_steps=200, slot_limits=True,
+    model=PolicyModelConfig(width=64, depth=2, heads=4, state_width=32, encoder="maxpool",
+                            point_frequencies=7))
 
 # --quick of every policy table (the `policy.` fields of its config): one demo, one
 # seed, tiny policies.
@@ -80,6 +84,7 @@ class PolicyDataConfig:
     observation: ObservationConfig = ObservationConfig()  # what the policies see.
     fit: PolicyFitConfig = TABLE_FIT  # their training.
     inference_steps: int = 10  # Euler steps per chunk (ManiFlow's configs; measured closer to the demos than 2 at this budget).
+    gripper_deadband: float = 0.005  # m, the rollouts' gripper driver (evaluation/closed_loop.py); 0: raw widths.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,13 +195,14 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
 
 
 def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_names:
-                      Sequence, cache_file: Path, seed: int = 0) -> dict:
+                      Sequence, cache_file: Path, seed: int = 0,
+                      gripper_deadband: float = 0.0) -> dict:
     """evaluate_policy's entry for the policy in `folder` on a cell, from cache_file
-    when it was judged for this policy record and cell."""
+    when it was judged for this policy record, cell and gripper driver."""
     record = policy_record(folder)
     key = content_key(json.dumps(record, sort_keys=True),
                       [str(s) for s in shape_names], [str(d) for d in layout_names],
-                      [c.max_steps for c in cases], seed)
+                      [c.max_steps for c in cases], seed, float(gripper_deadband))
     if cache_file.is_file():
         cached = json.loads(cache_file.read_text())
         if cached.get("key") == key:
@@ -204,6 +210,7 @@ def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_
     policy, observation = load_policy(folder)
     entry, _ = evaluate_policy(policy, observation,
                                int(record["stored_points"]), cases, views,
-                               shape_names, layout_names, jax.random.PRNGKey(seed))
+                               shape_names, layout_names, jax.random.PRNGKey(seed),
+                               gripper_deadband=gripper_deadband)
     save_json({"key": key, "entry": entry}, cache_file)
     return entry

@@ -119,7 +119,8 @@ def run(config: TableMainConfig, workspace: Workspace = Workspace(),
             for seed in config.policy.seeds:
                 entry = cached_evaluation(
                     folders[(policy, seed)], cases, views, [s.seed for s in shapes],
-                    [d.name for d in data.demos], out / "rollouts" / f"{task}_{policy}_{seed}.json")
+                    [d.name for d in data.demos], out / "rollouts" / f"{task}_{policy}_{seed}.json",
+                    gripper_deadband=config.policy.gripper_deadband)
                 entries.append(entry)
                 rollout_seconds += entry["seconds"]
                 rollouts += entry["total"]

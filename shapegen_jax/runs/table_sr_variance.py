@@ -105,7 +105,7 @@ def run(config: TableSRVarianceConfig, workspace: Workspace = Workspace(),
         entry, _ = evaluate_policy(
             policy, observation, int(policy_record(folder)["stored_points"]), resets,
             views * config.repeats, list(range(config.repeats)), [f"{s}/{d}" for s, d in positions],
-            jax.random.PRNGKey(config.seed), config.depth_noise)
+            jax.random.PRNGKey(config.seed), config.depth_noise, config.policy.gripper_deadband)
         per_repeat = np.array([[r["success"] for r in entry["rollouts"][k * len(cases):
                                                                         (k + 1) * len(cases)]]
                                for k in range(config.repeats)])     # [repeats, positions]

@@ -63,6 +63,7 @@ class PolicyFitConfig:
     horizon: int = 16  # Tp: action frames predicted per chunk.
     n_action_steps: int = 8  # actions executed per chunk (sets the sampler's pad_after).
     action_frame: str = "relative"  # targets: absolute rows | relative to the current state (policy/dataset.py).
+    slot_limits: bool = False  # action normaliser limits per chunk slot, not only per dimension (policy/normalizer.py).
     model: PolicyModelConfig = PolicyModelConfig()  # the network.
 
     def __post_init__(self):
