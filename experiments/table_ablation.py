@@ -7,6 +7,11 @@ tasks, with the correspondence baselines dropped in for the warp.
 Writes results/table_ablation/metrics.json (variants.<name> = {success, total},
 per_task, failure_reasons) and table.png. Shares its replay cache with
 table_realism.py (same --eval_* flags: the full and source rows are reused).
+
+The policy rows (policy.variants.<name> for full, nofwa, nogac, source; hang_mug,
+--policy_tasks for more) train policies on each variant's generated data and run them
+closed-loop on table_main.py's cell; full and source are table_main's policies.
+--policy_rows '' skips them.
 """
 
 from shapegen_jax.runs import table_ablation
@@ -22,6 +27,9 @@ def main(argv):
     metrics = table_ablation.run(config, workspace)
     print(metrics["table"])
     print(f"failure reasons: {metrics['failure_reasons']}")
+    if "policy" in metrics:
+        print("policy rows: " + ", ".join(f"{row} {cell['success']}/{cell['total']}" for row, cell
+                                          in metrics["policy"]["variants"].items()))
     print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 

@@ -128,6 +128,15 @@ def test_table_realism_and_ablation_quick(workspace):
     # At replay level ShapeGen changes actions only through the gripper action
     # correction, and every row replays the same scene: w/o g.a.c. is the source replay.
     assert ablation["per_task"]["nogac"] == ablation["per_task"]["source"]
+    # The policy rows: one policy per row on hang_mug's cell (1 test instance x 1 layout).
+    policy = ablation["policy"]
+    assert list(policy["variants"]) == ["full", "nofwa", "nogac", "source"]
+    for row, cell in policy["variants"].items():
+        assert cell["total"] == 1 and cell["per_seed"] == [cell["success"]], row
+        assert policy["per_task"]["hang_mug"][row] == cell
+    # nofwa and nogac trained on their own generated episodes.
+    for variant in ("nofwa", "nogac"):
+        assert (workspace / "generated" / "quick" / f"policy_hang_mug_{variant}_0.zarr").is_dir()
 
 
 def test_table_bad_task_is_one_line(workspace):

@@ -6,8 +6,9 @@ training/fit_policy.py).
                            points [To, N, 3], state [To, S])          # -> [Tp, A]
 
 Observation tokens (ManiFlow's encoder): DP3's point MLP (3 -> 32 -> 64 -> 128, LayerNorm
-+ ReLU) applied per point, with no max-pool, so each point of each of the To frames is a
-token; the state MLP's output (-> 64) is concatenated on every token of its frame, and a
++ ReLU) applied per point (to xyz, or with `point_frequencies` > 0 to xyz and their
+sinusoids: `point_features`), with no max-pool, so each point of each of the To frames
+is a token; the state MLP's output (-> 64) is concatenated on every token of its frame, and a
 linear layer projects to the width. `encoder="maxpool"` is DP3's global variant: one
 token per frame, the max over its points.
 

@@ -6,7 +6,8 @@ member returned as a Policy ready to act.
     policies, result = train_population(members, PolicyFitConfig(), observation)
 
 A member's normalisers are fitted on its own training episodes (DP3's LinearNormalizer:
-the state rows, and the action chunks in the fit's action frame), so two members on
+the state rows, and the action chunks in the fit's action frame, per slot with
+`slot_limits`), so two members on
 different data are two independent policies that merely share compiled steps.
 """
 

@@ -8,10 +8,11 @@ task's data into trained, saved policies and closed-loop verdicts, each resumabl
 
 Data. Every source demo <task>_<i> yields 15 generated episodes onto the category's
 default library (5 shapes x 3 scales; runs/generate.py, the README's main command,
-with the zarr at `stored_points` points per frame), into generated/policy_<task>_<i>;
-the source demos alone go through the same observation processing into
+with the zarr at `stored_points` points per frame), into generated/policy_<task>_<i>
+(generated/policy_<task>_<variant>_<i> for the ablations nofwa and nogac); the source
+demos alone go through the same observation processing into
 generated/policy_<task>_source (generation/source.py). "source" trains on the latter,
-"shapegen" on it plus every generated zarr.
+"shapegen" (or an ablation) on it plus every generated zarr of its variant.
 
 Resuming. A zarr is remade when its recorded settings differ. A policy folder is
 reused when its policy.json records this fit config, these zarrs and their content
@@ -26,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+import shutil
 import time
 from typing import Sequence
 
@@ -47,6 +49,9 @@ from shapegen_jax.utils.cache import content_key
 from shapegen_jax.utils.config_flags import save_json, to_dict
 
 POLICIES = ("source", "shapegen")
+# Generation variants a policy can train on: ShapeGen ("shapegen") and the paper's
+# ablations (GenerationConfig.nofwa / nogac), each with the source demos.
+GENERATED = {"shapegen": {}, "nofwa": {"nofwa": True}, "nogac": {"nogac": True}}
 
 # The CPU budget (README, "Policies"): DP3's global max-pool encoder and a 2 x 64 DiTX
 # with 128 points train at about 55 ms per step per policy on 2 cores (a population of
@@ -115,25 +120,30 @@ def _generated_current(path: Path, request: generate.GenerateConfig) -> bool:
 
 
 def task_data(config: PolicyDataConfig, workspace: Workspace, task: str,
-              progress: bool = True) -> TaskData:
-    """The task's demos and zarrs (module docstring), each made when missing or made
-    with other settings."""
+              progress: bool = True, variants: Sequence[str] = ("shapegen",)) -> TaskData:
+    """The task's demos and zarrs (module docstring) for "source" and each of
+    `variants` (keys of GENERATED), each made when missing or made with other
+    settings."""
     demos = inputs.source_demos(workspace, task, config.num_demos, progress=progress)
     source = workspace.generated(f"policy_{task}_source")
     if not _source_current(source, config.stored_points, len(demos)):
         write_source_zarr([load_demo(d) for d in demos], source,
                           GenerationConfig(num_points=config.stored_points))
-    generated = []
-    for index, demo in enumerate(demos):
-        path = workspace.generated(f"policy_{task}_{index}")
-        request = generate.GenerateConfig(
-            demo=str(demo), num_points=config.stored_points, scales=config.generation_scales,
-            out=str(path), figure=False,
-            out_dir=str(workspace.results(f"generate_policy_{task}_{index}")))
-        if not _generated_current(path, request):
-            generate.run(request, workspace, progress=progress)
-        generated.append(path)
-    return TaskData(task, demos, {"source": [source], "shapegen": [source] + generated})
+    zarrs = {"source": [source]}
+    for variant in variants:
+        name = f"policy_{task}" if variant == "shapegen" else f"policy_{task}_{variant}"
+        generated = []
+        for index, demo in enumerate(demos):
+            path = workspace.generated(f"{name}_{index}")
+            request = generate.GenerateConfig(
+                demo=str(demo), num_points=config.stored_points,
+                scales=config.generation_scales, out=str(path), figure=False,
+                out_dir=str(workspace.results(f"generate_{name}_{index}")), **GENERATED[variant])
+            if not _generated_current(path, request):
+                generate.run(request, workspace, progress=progress)
+            generated.append(path)
+        zarrs[variant] = [source] + generated
+    return TaskData(task, demos, zarrs)
 
 
 def policy_folder(workspace: Workspace, table: str, task: str, policy: str, seed: int) -> Path:
@@ -175,8 +185,17 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
     episodes = {name: load_episodes(data.zarrs[name], config.observation,
                                     cache_dir=workspace.cache()) for name in policies}
     keys = list(folders)
-    checkpoint_dir = folders[keys[0]].parent.parent.with_suffix(".ckpt") \
-        if config.fit.checkpoint_every else None
+    checkpoint_dir = None
+    if config.fit.checkpoint_every:
+        # One folder per training run (its fit, data, observation and seeds), so an
+        # interrupted run resumes and a changed one starts afresh; other runs' are stale.
+        root = folders[keys[0]].parent.parent.with_suffix(".ckpt")
+        run = content_key(to_dict(config.fit), to_dict(config.observation), list(config.seeds),
+                          [keys_of[name] for name in policies])
+        checkpoint_dir = root / run
+        for stale in (root.iterdir() if root.is_dir() else ()):
+            if stale.name != run:
+                shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
     began = time.perf_counter()
     trained, _ = train_population(
         [Member(episodes[name], seed) for name, seed in keys], config.fit, config.observation,
