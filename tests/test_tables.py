@@ -2,6 +2,7 @@
 to end with --quick (sharing one workspace, so the ablation reuses the realism run's
 libraries, demos, plugs and replays)."""
 
+import dataclasses
 import json
 from pathlib import Path
 import subprocess
@@ -14,6 +15,9 @@ from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
+from shapegen_jax.runs import table_main
+from shapegen_jax.runs.policy_setup import task_data, trained_policies
+from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.shapes.procedural import make_shape
 from shapegen_jax.utils.cache import code_digest, import_closure
 from shapegen_jax.world import expert as E
@@ -137,6 +141,22 @@ def test_table_realism_and_ablation_quick(workspace):
     # nofwa and nogac trained on their own generated episodes.
     for variant in ("nofwa", "nogac"):
         assert (workspace / "generated" / "quick" / f"policy_hang_mug_{variant}_0.zarr").is_dir()
+
+
+def test_policy_checkpoints_follow_the_run(workspace):
+    """A table's training checkpoints live in one folder per training run: a run with
+    another fit starts afresh (the old run's folder goes) instead of refusing it."""
+    config = quick_config(table_main.TableMainConfig(), table_main.QUICK).policy
+    config = dataclasses.replace(config, fit=dataclasses.replace(config.fit, checkpoint_every=20))
+    space = Workspace(root=str(workspace), quick=True)
+    data = task_data(config, space, "hang_mug", progress=False)
+    root = Path(workspace, "policies", "quick", "ckpt_test", "hang_mug.ckpt")
+    trained_policies(config, space, "ckpt_test", data, progress=False)
+    first = sorted(p.name for p in root.iterdir())
+    shorter = dataclasses.replace(config, fit=dataclasses.replace(config.fit, steps=20))
+    trained_policies(shorter, space, "ckpt_test", data, progress=False)
+    second = sorted(p.name for p in root.iterdir())
+    assert len(first) == len(second) == 1 and first != second
 
 
 def test_table_bad_task_is_one_line(workspace):
