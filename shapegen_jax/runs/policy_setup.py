@@ -194,8 +194,10 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
                           [keys_of[name] for name in policies])
         checkpoint_dir = root / run
         for stale in (root.iterdir() if root.is_dir() else ()):
-            if stale.name != run:
-                shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
+            if stale.name != run and stale.is_dir():
+                shutil.rmtree(stale)
+            elif stale.name != run:
+                stale.unlink()
     began = time.perf_counter()
     trained, _ = train_population(
         [Member(episodes[name], seed) for name, seed in keys], config.fit, config.observation,
