@@ -110,13 +110,17 @@ def _source_current(path: Path, points: int, num_demos: int) -> bool:
 
 def _generated_current(path: Path, request: generate.GenerateConfig) -> bool:
     """Whether the zarr at `path` was written by generate.run with `request` (its
-    results' config.json records every field)."""
+    results' config.json records every field but one: save_config writes the run's
+    Workspace over GenerationConfig.workspace, the workspace box, which is a default
+    here). Comparing that key too made every table run regenerate every zarr."""
     recorded = Path(request.out_dir) / "config.json"
     if not (path / ".zgroup").is_file() or not recorded.is_file():
         return False
     fields = json.loads(recorded.read_text())
-    fields.pop("workspace", None)
-    return fields == json.loads(json.dumps(to_dict(request)))
+    wanted = json.loads(json.dumps(to_dict(request)))
+    for either in (fields, wanted):
+        either.pop("workspace", None)
+    return fields == wanted
 
 
 def task_data(config: PolicyDataConfig, workspace: Workspace, task: str,
