@@ -4,9 +4,11 @@ with the observation fidelity of ShapeGen's composites.
     python experiments/table_realism.py
     python experiments/table_realism.py --eval_tasks hang_mug,serve_kettle --fidelity_every 10
 
+    python experiments/table_realism.py --policy_tasks ''   # replay columns only
+
 Writes results/table_realism/metrics.json (tasks.<task>.{shapegen,source},
-total, fidelity_chamfer_mm_mean/p95, source_fidelity_chamfer_mm_mean, failure_reasons)
-and table.png.
+total, fidelity_chamfer_mm_mean/p95, source_fidelity_chamfer_mm_mean, failure_reasons;
+policy.tasks.<task>.{shapegen,source} for the policy columns), table.png and policy.png.
 """
 
 from shapegen_jax.runs import table_realism
@@ -28,6 +30,9 @@ def main(argv):
               f"{metrics['fidelity_chamfer_mm_p95']:.2f} mm p95; source observation "
               f"{metrics['source_fidelity_chamfer_mm_mean']:.2f} mm mean")
     print(f"failure reasons: {metrics['failure_reasons']}")
+    if "policy" in metrics:
+        print("policy columns (closed loop on the object generated onto):")
+        print(metrics["policy"]["table"])
     print(f"wrote {config.results_dir(workspace)}/metrics.json")
 
 

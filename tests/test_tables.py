@@ -118,6 +118,20 @@ def test_table_realism_and_ablation_quick(workspace):
     assert "ShapeGen" in out.stdout and (workspace / "realism" / "table.png").is_file()
     assert json.loads((workspace / "realism" / "config.json").read_text())["eval"][
         "num_demos"] == 1
+    # The policy columns: hang_mug's shapegen policy trained on the episode generated onto
+    # the test shape alone, both policies run on that shape at the demo's layout.
+    columns = realism["policy"]["tasks"]
+    assert list(columns) == ["hang_mug"]
+    assert columns["hang_mug"]["test_shape"].startswith("test_")
+    assert columns["hang_mug"]["scale_factor"] > 0
+    for policy in ("shapegen", "source"):
+        cell = columns["hang_mug"][policy]
+        assert cell["total"] == 1 and cell["per_seed"] == [cell["success"]], policy
+        assert sum(cell["reasons"].values()) == 1 - cell["success"]
+    record = json.loads((workspace / "policies" / "quick" / "table_realism" / "hang_mug" /
+                         "shapegen" / "seed_0" / "policy.json").read_text())
+    assert len(record["sources"]) == 1 and "realism" in record["sources"][0]
+    assert (workspace / "realism" / "policy.png").is_file()
 
     run_script(workspace, "table_ablation.py", "--quick", "--out_dir", "ablation")
     ablation = json.loads((workspace / "ablation" / "metrics.json").read_text())
@@ -137,7 +151,7 @@ def test_table_realism_and_ablation_quick(workspace):
     assert list(policy["variants"]) == ["full", "nofwa", "nogac", "source"]
     for row, cell in policy["variants"].items():
         assert cell["total"] == 1 and cell["per_seed"] == [cell["success"]], row
-        assert policy["per_task"]["hang_mug"][row] == cell
+        assert {k: policy["per_task"]["hang_mug"][row][k] for k in cell} == cell
     # nofwa and nogac trained on their own generated episodes.
     for variant in ("nofwa", "nogac"):
         assert (workspace / "generated" / "quick" / f"policy_hang_mug_{variant}_0.zarr").is_dir()

@@ -79,7 +79,8 @@ class TaskSetup:
       task: task name; demos: the loaded source demos; worlds: their World objects.
       object_name / anchor_name: the substituted object and pour_water's static mug (or
         None).
-      library / anchor_library: eval libraries (default library + test shapes).
+      library / anchor_library: eval libraries (default library + test shapes);
+        library_dir: the former's folder.
       test_indices / anchor_indices: the test shapes' library indices.
       shapes: library shape name -> ProceduralShape, for the test shapes.
       plugged / anchor_plugged: S_a (and the static mug) plugged into their library.
@@ -94,6 +95,7 @@ class TaskSetup:
     test_indices: list[int]
     shapes: dict
     plugged: PointMapper
+    library_dir: Path | None = None
     anchor_library: ShapeLibrary | None = None
     anchor_indices: list[int] = dataclasses.field(default_factory=list)
     anchor_plugged: PointMapper | None = None
@@ -137,7 +139,8 @@ class BaselineMapper:
 
 
 # An eval library: (library with the test shapes, their indices, name -> ProceduralShape).
-EvalLibrary = tuple[ShapeLibrary, list, dict]
+# (the library, the test shapes' indices, their names -> shapes, the library's folder)
+EvalLibrary = tuple[ShapeLibrary, list, dict, Path]
 
 
 def prepare_task(task: str, demo_paths: Sequence[Path],
@@ -152,17 +155,17 @@ def prepare_task(task: str, demo_paths: Sequence[Path],
     demos = [load_demo(p) for p in demo_paths]
     worlds = [load_world(p) for p in demo_paths]
     name = worlds[0][1]["gripped"]
-    library, indices, shapes = eval_library(E.TASK_CATEGORY[task])
+    library, indices, shapes, library_dir = eval_library(E.TASK_CATEGORY[task])
     plugged = library.plug(demos[0].objects[name].mesh, name=f"{name}_scan",
                            progress=progress, cache_dir=cache_root, sample_cache=cache_root)
     setup = TaskSetup(task=task, demos=demos, worlds=[w for w, _ in worlds], object_name=name,
                       anchor_name=None, library=library, test_indices=indices,
-                      shapes=dict(shapes), plugged=plugged,
+                      shapes=dict(shapes), plugged=plugged, library_dir=Path(library_dir),
                       inputs_key=_inputs_key(demo_paths, demos, library))
     anchors = anchor_objects(demos[0], name)
     if anchors:
         anchor = anchors[0]
-        a_library, a_indices, a_shapes = eval_library(
+        a_library, a_indices, a_shapes, _ = eval_library(
             demos[0].annotation.objects[anchor].category)
         setup.anchor_name = anchor
         setup.anchor_library, setup.anchor_indices = a_library, a_indices

@@ -136,18 +136,27 @@ def task_data(config: PolicyDataConfig, workspace: Workspace, task: str,
     zarrs = {"source": [source]}
     for variant in variants:
         name = f"policy_{task}" if variant == "shapegen" else f"policy_{task}_{variant}"
-        generated = []
-        for index, demo in enumerate(demos):
-            path = workspace.generated(f"{name}_{index}")
-            request = generate.GenerateConfig(
-                demo=str(demo), num_points=config.stored_points,
-                scales=config.generation_scales, out=str(path), figure=False,
-                out_dir=str(workspace.results(f"generate_{name}_{index}")), **GENERATED[variant])
-            if not _generated_current(path, request):
-                generate.run(request, workspace, progress=progress)
-            generated.append(path)
-        zarrs[variant] = [source] + generated
+        zarrs[variant] = [source] + generated_zarrs(config, workspace, demos, name, progress,
+                                                    **GENERATED[variant])
     return TaskData(task, demos, zarrs)
+
+
+def generated_zarrs(config: PolicyDataConfig, workspace: Workspace, demos: Sequence[Path],
+                    name: str, progress: bool = True, **request) -> list[Path]:
+    """generated/<name>_<i>: ShapeGen's episodes from each demo (generate.run with
+    `request`'s GenerateConfig fields, at config's points and scales unless given),
+    each made when missing or made with other settings."""
+    request = {"scales": config.generation_scales, **request}
+    generated = []
+    for index, demo in enumerate(demos):
+        path = workspace.generated(f"{name}_{index}")
+        wanted = generate.GenerateConfig(
+            demo=str(demo), num_points=config.stored_points, out=str(path), figure=False,
+            out_dir=str(workspace.results(f"generate_{name}_{index}")), **request)
+        if not _generated_current(path, wanted):
+            generate.run(wanted, workspace, progress=progress)
+        generated.append(path)
+    return generated
 
 
 def policy_folder(workspace: Workspace, table: str, task: str, policy: str, seed: int) -> Path:
@@ -239,3 +248,30 @@ def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_
                                gripper_deadband=gripper_deadband)
     save_json({"key": key, "entry": entry}, cache_file)
     return entry
+
+
+def evaluated_cell(folders: dict[tuple[str, int], Path], policy: str,
+                   config: PolicyDataConfig, cases, views, shape_names: Sequence,
+                   layout_names: Sequence, rollouts_dir: Path, stem: str,
+                   progress: bool = True) -> tuple[dict, list[dict]]:
+    """Every seed's `policy` (folders from trained_policies) on one table cell, each
+    judged through cached_evaluation (cache rollouts_dir/<stem>_<policy>_<seed>.json).
+    Returns (the cell summed over seeds: {success, total, per_instance, per_seed,
+    reasons}, each seed's entry)."""
+    entries = []
+    for seed in config.seeds:
+        entry = cached_evaluation(folders[(policy, seed)], cases, views, shape_names,
+                                  layout_names, rollouts_dir / f"{stem}_{policy}_{seed}.json",
+                                  gripper_deadband=config.gripper_deadband)
+        entries.append(entry)
+        if progress:
+            print(f"{stem} {policy} seed {seed}: {entry['success']}/{entry['total']}, "
+                  f"per instance {entry['per_instance']}, failures {entry['reasons']}",
+                  flush=True)
+    reasons = sorted({k for e in entries for k in e["reasons"]}, key=str)
+    cell = {"success": int(sum(e["success"] for e in entries)),
+            "total": int(sum(e["total"] for e in entries)),
+            "per_instance": [int(sum(v)) for v in zip(*(e["per_instance"] for e in entries))],
+            "per_seed": [int(e["success"]) for e in entries],
+            "reasons": {k: sum(e["reasons"].get(k, 0) for e in entries) for k in reasons}}
+    return cell, entries

@@ -40,10 +40,11 @@ def task_setups(config: ep.EvalConfig, workspace: Workspace,
         source = procedural.make_shape(category, DEFAULT_SEEDS[category])
         shapes = held_out_shapes(tasks, source, config.num_test_shapes, config.scales,
                                  config.test_first_seed)
-        library, _, indices = evaluation_library(
+        library, folder, indices = evaluation_library(
             inputs.library_folder(workspace, category, progress=progress), shapes,
             workspace.cache(), progress)
-        return library, indices, {library.names[i]: s for i, s in zip(indices, shapes)}
+        return (library, indices, {library.names[i]: s for i, s in zip(indices, shapes)},
+                folder)
 
     for task in config.tasks:
         paths = inputs.source_demos(workspace, task, config.num_demos, config.seed, progress)

@@ -31,7 +31,7 @@ from shapegen_jax.evaluation.tables import (bar_figure, check_tasks, failure_rea
                                             text_table)
 from shapegen_jax.runs.eval_policy import POLICY_TEST_FIRST_SEED
 from shapegen_jax.runs.policy_setup import (GENERATED, POLICIES, QUICK_POLICY,
-                                            PolicyDataConfig, cached_evaluation, task_data,
+                                            PolicyDataConfig, evaluated_cell, task_data,
                                             trained_policies)
 from shapegen_jax.runs.replay_setup import QUICK as REPLAY_QUICK, task_setups
 from shapegen_jax.runs.workspace import Workspace, save_config
@@ -91,17 +91,9 @@ def policy_rows(config: TableAblationConfig, workspace: Workspace, out_dir: Path
         cases, views = rollout_cases(task, data.demos, shapes, 1.0, config.max_steps_factor)
         per_task[task] = {}
         for row, name in zip(config.policy_rows, names):
-            entries = [cached_evaluation(
-                folders[(name, seed)], cases, views, [s.seed for s in shapes],
-                [d.name for d in data.demos], out_dir / "rollouts" / f"{task}_{name}_{seed}.json",
-                gripper_deadband=config.policy.gripper_deadband) for seed in config.policy.seeds]
-            per_task[task][row] = {"success": int(sum(e["success"] for e in entries)),
-                                   "total": int(sum(e["total"] for e in entries)),
-                                   "per_seed": [int(e["success"]) for e in entries]}
-            if progress:
-                print(f"policy {task} {row}: {per_task[task][row]['success']}/"
-                      f"{per_task[task][row]['total']}, failures "
-                      f"{[e['reasons'] for e in entries]}", flush=True)
+            per_task[task][row], _ = evaluated_cell(
+                folders, name, config.policy, cases, views, [s.seed for s in shapes],
+                [d.name for d in data.demos], out_dir / "rollouts", task, progress)
     rows = {row: {"success": sum(per_task[t][row]["success"] for t in per_task),
                   "total": sum(per_task[t][row]["total"] for t in per_task),
                   "per_seed": [sum(v) for v in zip(*(per_task[t][row]["per_seed"]

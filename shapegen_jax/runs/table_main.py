@@ -27,7 +27,7 @@ from shapegen_jax.evaluation.tables import check_tasks
 from shapegen_jax.policy.store import policy_record
 from shapegen_jax.runs.eval_policy import POLICY_TEST_FIRST_SEED
 from shapegen_jax.runs.policy_setup import (POLICIES, QUICK_POLICY, PolicyDataConfig,
-                                            cached_evaluation, task_data, trained_policies)
+                                            evaluated_cell, task_data, trained_policies)
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.utils.config_flags import save_json
 from shapegen_jax.visualization.figures import plt, save_figure
@@ -115,28 +115,14 @@ def run(config: TableMainConfig, workspace: Workspace = Workspace(),
         cases, views = rollout_cases(task, data.demos, shapes, 1.0, config.max_steps_factor)
         cells[task] = {}
         for policy in POLICIES:
-            entries = []
-            for seed in config.policy.seeds:
-                entry = cached_evaluation(
-                    folders[(policy, seed)], cases, views, [s.seed for s in shapes],
-                    [d.name for d in data.demos], out / "rollouts" / f"{task}_{policy}_{seed}.json",
-                    gripper_deadband=config.policy.gripper_deadband)
-                entries.append(entry)
-                rollout_seconds += entry["seconds"]
-                rollouts += entry["total"]
-                inference_ms.append(entry["inference_ms_per_chunk"])
-                if progress:
-                    print(f"{task} {policy} seed {seed}: {entry['success']}/{entry['total']}, "
-                          f"per instance {entry['per_instance']}, failures {entry['reasons']}",
-                          flush=True)
-            cells[task][policy] = {
-                "success": int(sum(e["success"] for e in entries)),
-                "total": int(sum(e["total"] for e in entries)),
-                "per_instance": np.sum([e["per_instance"] for e in entries], 0).tolist(),
-                "per_seed": [int(e["success"]) for e in entries],
-                "reasons": {k: sum(e["reasons"].get(k, 0) for e in entries)
-                            for k in sorted({k for e in entries for k in e["reasons"]}, key=str)},
-                "test_shapes": [s.seed for s in shapes]}
+            cell, entries = evaluated_cell(folders, policy, config.policy, cases, views,
+                                           [s.seed for s in shapes],
+                                           [d.name for d in data.demos], out / "rollouts",
+                                           task, progress)
+            cells[task][policy] = {**cell, "test_shapes": [s.seed for s in shapes]}
+            rollout_seconds += sum(e["seconds"] for e in entries)
+            rollouts += sum(e["total"] for e in entries)
+            inference_ms.extend(e["inference_ms_per_chunk"] for e in entries)
     metrics = {"tasks": cells, "paper": {t: PAPER[t] for t in config.tasks if t in PAPER},
                "seconds_total": time.perf_counter() - began,
                # From the policies' records, so a resumed run reports the training it used.
