@@ -320,7 +320,8 @@ def test_eval_policy_quick_reports_cells(tmp_path):
     metrics = eval_policy.run(config, workspace, progress=False)
     entry = metrics["policies"]["seed_0"]
     assert entry["total"] == 1 and entry["per_instance"] == [entry["success"]]
-    assert sum(entry["reasons"].values()) == 1 and entry["rollouts"][0]["steps"] > 1
+    assert sum(entry["reasons"].values()) == 1 - entry["success"]
+    assert entry["rollouts"][0]["steps"] > 1
     out = tmp_path / "results" / "quick" / "eval_policy_hang_mug"
     assert (out / "rollout.png").is_file()
     rollouts = open_zarr(out / "rollouts_seed_0.zarr")

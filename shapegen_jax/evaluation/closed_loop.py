@@ -186,7 +186,7 @@ def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_point
     seconds = time.perf_counter() - began
     success = np.array([r.success for r in results]).reshape(len(shape_names),
                                                              len(layout_names))
-    reasons = [r.verdict.reason for r in results]
+    reasons = [r.verdict.reason for r in results if not r.success]
     pairs = [(s, d) for s in shape_names for d in layout_names]
     entry = {"success": int(success.sum()), "total": int(success.size),
              "per_instance": success.sum(1).tolist(), "per_layout": success.sum(0).tolist(),

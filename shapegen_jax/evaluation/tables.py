@@ -36,19 +36,24 @@ def text_table(rows: dict[str, dict[str, dict]], columns: Sequence[str]) -> str:
 
 
 def bar_figure(rows: dict[str, dict[str, dict]], columns: Sequence[str], path: Path,
-               title: str) -> str:
-    """Success rate per task (groups) and row (bars) as a PNG."""
+               title: str, ylabel: str = "replay success",
+               reference: dict[str, dict[str, float]] | None = None) -> str:
+    """Success rate per task (groups) and row (bars) as a PNG; reference: row ->
+    column -> rate drawn over the row's bars as open markers (the paper's numbers)."""
     fig, ax = plt.subplots(figsize=(1.6 + 1.5 * len(columns), 3.2))
     width = 0.8 / max(len(rows), 1)
     for i, (name, cells) in enumerate(rows.items()):
         rates = [cells[c]["success"] / max(cells[c]["total"], 1) for c in columns]
-        ax.bar(np.arange(len(columns)) + (i - (len(rows) - 1) / 2) * width, rates, width,
-               label=name)
+        x = np.arange(len(columns)) + (i - (len(rows) - 1) / 2) * width
+        ax.bar(x, rates, width, label=name)
+        marks = [(reference or {}).get(name, {}).get(c, np.nan) for c in columns]
+        if not np.all(np.isnan(marks)):
+            ax.plot(x, marks, "o", mfc="none", mec="k", label=f"{name} (paper)")
     ax.set_xticks(np.arange(len(columns)), columns, fontsize=8)
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel("replay success")
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, ncol=min(len(rows), 4), loc="upper center",
+    ax.legend(fontsize=7, ncol=min(len(rows) * (2 if reference else 1), 4), loc="upper center",
               bbox_to_anchor=(0.5, -0.12))
     return str(save_figure(fig, path))
 

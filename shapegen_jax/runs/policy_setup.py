@@ -257,7 +257,7 @@ def evaluated_cell(folders: dict[tuple[str, int], Path], policy: str,
     """Every seed's `policy` (folders from trained_policies) on one table cell, each
     judged through cached_evaluation (cache rollouts_dir/<stem>_<policy>_<seed>.json).
     Returns (the cell summed over seeds: {success, total, per_instance, per_seed,
-    reasons}, each seed's entry)."""
+    reasons: failure reason -> count}, each seed's entry)."""
     entries = []
     for seed in config.seeds:
         entry = cached_evaluation(folders[(policy, seed)], cases, views, shape_names,
@@ -268,10 +268,10 @@ def evaluated_cell(folders: dict[tuple[str, int], Path], policy: str,
             print(f"{stem} {policy} seed {seed}: {entry['success']}/{entry['total']}, "
                   f"per instance {entry['per_instance']}, failures {entry['reasons']}",
                   flush=True)
-    reasons = sorted({k for e in entries for k in e["reasons"]}, key=str)
+    failed = [r["reason"] for e in entries for r in e["rollouts"] if not r["success"]]
     cell = {"success": int(sum(e["success"] for e in entries)),
             "total": int(sum(e["total"] for e in entries)),
             "per_instance": [int(sum(v)) for v in zip(*(e["per_instance"] for e in entries))],
             "per_seed": [int(e["success"]) for e in entries],
-            "reasons": {k: sum(e["reasons"].get(k, 0) for e in entries) for k in reasons}}
+            "reasons": {k: failed.count(k) for k in sorted(set(failed))}}
     return cell, entries

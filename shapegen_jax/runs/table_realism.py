@@ -174,7 +174,10 @@ def run(config: TableRealismConfig, workspace: Workspace = Workspace(),
         metrics["policy"] = {
             "tasks": policy, "paper": {t: POLICY_PAPER[t] for t in columns if t in POLICY_PAPER},
             "table": text_table(policy_rows, columns),
-            "figure": bar_figure(policy_rows, columns, out_dir / "policy.png",
-                                 "policy success on the object generated onto")}
+            "figure": bar_figure(
+                policy_rows, columns, out_dir / "policy.png",
+                "policies closed loop on the object generated onto", "policy success",
+                {row: {t: POLICY_PAPER[t][key] / 5 for t in columns if t in POLICY_PAPER}
+                 for row, key in (("source", "source"), ("ShapeGen", "shapegen"))})}
     save_json(metrics, out_dir / "metrics.json")
     return metrics
