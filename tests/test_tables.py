@@ -15,7 +15,7 @@ from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
-from shapegen_jax.runs import table_main
+from shapegen_jax.runs import table_main, table_realism
 from shapegen_jax.runs.policy_setup import task_data, trained_policies
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.shapes.procedural import make_shape
@@ -179,6 +179,18 @@ def test_table_bad_task_is_one_line(workspace):
                             text=True, timeout=120)
     assert result.returncode == 1
     assert result.stderr.strip().splitlines()[-1].startswith("ConfigError: eval.tasks")
+
+
+def test_realism_policy_columns_refuse_what_the_replay_does_not_run():
+    with pytest.raises(ConfigError, match=r"policy_tasks: \['hang_mug_hard'\] are not in "
+                                          "eval.tasks"):
+        table_realism.check_policy_columns(table_realism.TableRealismConfig(
+            eval=ep.EvalConfig(tasks=("hang_mug",))))
+    with pytest.raises(ConfigError, match="policy_test_shape: 5 is not one of the 5"):
+        table_realism.check_policy_columns(table_realism.TableRealismConfig(
+            policy_test_shape=5))
+    table_realism.check_policy_columns(table_realism.TableRealismConfig(  # replay only
+        eval=ep.EvalConfig(tasks=("serve_kettle",)), policy_tasks=()))
 
 
 def test_policy_tables_quick(workspace):

@@ -138,8 +138,8 @@ class BaselineMapper:
         return out[0] if single else np.stack(out)
 
 
-# An eval library: (library with the test shapes, their indices, name -> ProceduralShape).
-# (the library, the test shapes' indices, their names -> shapes, the library's folder)
+# An eval library: (the library with the test shapes, their indices, their names ->
+# ProceduralShape, the library's folder).
 EvalLibrary = tuple[ShapeLibrary, list, dict, Path]
 
 
