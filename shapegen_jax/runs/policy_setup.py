@@ -207,9 +207,11 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
                           [keys_of[name] for name in policies])
         checkpoint_dir = root / run
         for stale in (root.iterdir() if root.is_dir() else ()):
-            if stale.name != run and stale.is_dir():
+            if stale.name == run:
+                continue
+            if stale.is_dir():
                 shutil.rmtree(stale)
-            elif stale.name != run:
+            else:
                 stale.unlink()
     began = time.perf_counter()
     trained, _ = train_population(

@@ -34,6 +34,7 @@ from shapegen_jax.evaluation.episodes import EvalConfig
 from shapegen_jax.evaluation.fidelity import FidelityMeter, summarize
 from shapegen_jax.evaluation.tables import (bar_figure, check_tasks, failure_reasons, tally,
                                             text_table)
+from shapegen_jax.generation.substitution import relative_scale_factor
 from shapegen_jax.runs.policy_setup import (QUICK_POLICY, PolicyDataConfig, TaskData,
                                             evaluated_cell, generated_zarrs, task_data,
                                             trained_policies)
@@ -98,16 +99,16 @@ def policy_columns(config: TableRealismConfig, setup: ep.TaskSetup, workspace: W
     folders.update(found)
     # The object the generated episodes hold: the test shape at the factor that scale 1.0
     # gives it (its bounding-box diagonal that of the source object).
-    scene = next(s for s in ep.episode_substitutions(setup, 0, "full", (1.0,))
-                 if s.shape_name == name)
-    cases, views = rollout_cases(task, main.demos, [setup.shapes[name]], scene.scale_factor,
+    factor = relative_scale_factor(setup.library.records[index].mesh,
+                                   setup.plugged.record.mesh, 1.0)
+    cases, views = rollout_cases(task, main.demos, [setup.shapes[name]], factor,
                                  config.max_steps_factor)
-    label = f"{setup.shapes[name].seed}x{scene.scale_factor:.4f}"
+    label = f"{setup.shapes[name].seed}x{factor:.4f}"
     cells = {policy: evaluated_cell(folders, policy, config.policy, cases, views, [label],
                                     [d.name for d in main.demos], out_dir / "rollouts", task,
                                     progress)[0]
              for policy in ("shapegen", "source")}
-    return {**cells, "test_shape": name, "scale_factor": float(scene.scale_factor),
+    return {**cells, "test_shape": name, "scale_factor": factor,
             "seconds_train": seconds + spent, "seconds": time.perf_counter() - began}
 
 
