@@ -322,6 +322,8 @@ def test_eval_policy_quick_reports_cells(tmp_path):
     assert entry["total"] == 1 and entry["per_instance"] == [entry["success"]]
     assert sum(entry["reasons"].values()) == 1 - entry["success"]
     assert entry["rollouts"][0]["steps"] > 1
+    offsets = [r["grasp_offset_mm"] for r in entry["rollouts"]]
+    assert entry["grasp_offset_mm"]["grasped"] == sum(o is not None for o in offsets)
     out = tmp_path / "results" / "quick" / "eval_policy_hang_mug"
     assert (out / "rollout.png").is_file()
     rollouts = open_zarr(out / "rollouts_seed_0.zarr")

@@ -5,6 +5,7 @@ and a demo folder replays from its world.json."""
 import numpy as np
 import pytest
 
+from shapegen_jax.evaluation.closed_loop import grasp_offset
 from shapegen_jax.runs.make_demo import make_demos
 from shapegen_jax.runs.workspace import Workspace
 from shapegen_jax.world import expert as E
@@ -175,6 +176,9 @@ def test_rollout_of_expert_actions_gives_the_replay_verdict(task, episodes):
         assert result.success == reference.success and result.verdict.reason == reference.reason
         np.testing.assert_allclose(result.verdict.object_poses, reference.object_poses)
     assert results[0].success and not results[1].success
+    # The expert's own grasp is what grasp_offset measures from; a scaled copy has none.
+    np.testing.assert_allclose(grasp_offset(cases[0], results[0]), 0.0, atol=1e-6)
+    assert grasp_offset(cases[1], results[1]) is None
     # The controller saw frames with the robot in them (depth changes between chunks).
     assert len(controller.seen) > 4 and not np.array_equal(controller.seen[0][0],
                                                            controller.seen[-1][0])

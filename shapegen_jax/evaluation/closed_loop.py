@@ -52,6 +52,7 @@ from shapegen_jax.generation.writer import EpisodeWriter, pose_rows, rows_to_pos
 from shapegen_jax.policy.dataset import ObservationConfig, in_points_frame, policy_points
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.visualization.figures import point_sets_figure
+from shapegen_jax.world import expert as E
 from shapegen_jax.world.recording import load_world
 from shapegen_jax.world.replay import ReplayObject
 from shapegen_jax.world.rollout import RolloutCase, run_rollouts
@@ -168,6 +169,31 @@ def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: floa
     return cases, views
 
 
+def grasp_offset(case: RolloutCase, result) -> np.ndarray | None:
+    """Where a rollout grasped, against the scripted expert: the EE position at the grasp
+    (replay's attach frame) minus the expert's grasp of the same object where it stood,
+    [3] m in the base frame. None when the object was never grasped, or is scaled (the
+    expert grasps a shape at fixed depths, so a scaled shape's grasp is not its grasp
+    scaled). A continuous measure of the precision that success alone hides: measured
+    on hang_mug, the tables' policies closed on the mug 26-40 mm below the expert's
+    grasp height (README, "Policies")."""
+    attach = result.verdict.attach
+    if attach is None or case.obj.scale != 1.0:
+        return None
+    expert = case.start_pose @ E.task_grasp(case.task, case.obj.shape)[0]
+    return np.asarray(result.actions[attach, :3, 3] - expert[:3, 3], float)
+
+
+def grasp_offset_summary(offsets_mm: Sequence) -> dict:
+    """Medians over the rollouts that grasped of grasp_offset (mm, each [3] or None):
+    {grasped, height_median (signed: negative = below the expert's), horizontal_median}."""
+    found = np.array([o for o in offsets_mm if o is not None], float).reshape(-1, 3)
+    if not len(found):
+        return {"grasped": 0, "height_median": None, "horizontal_median": None}
+    return {"grasped": int(len(found)), "height_median": float(np.median(found[:, 2])),
+            "horizontal_median": float(np.median(np.linalg.norm(found[:, :2], axis=1)))}
+
+
 def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_points: int,
                     cases: Sequence[RolloutCase], views: Sequence[CameraView],
                     shape_names: Sequence, layout_names: Sequence, key: jax.Array,
@@ -188,12 +214,17 @@ def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_point
                                                              len(layout_names))
     reasons = [r.verdict.reason for r in results if not r.success]
     pairs = [(s, d) for s in shape_names for d in layout_names]
+    offsets = [grasp_offset(c, r) for c, r in zip(cases, results)]
+    offsets_mm = [None if o is None else np.round(1e3 * o, 2).tolist() for o in offsets]
     entry = {"success": int(success.sum()), "total": int(success.size),
              "per_instance": success.sum(1).tolist(), "per_layout": success.sum(0).tolist(),
              "reasons": {k: reasons.count(k) for k in sorted(set(reasons), key=str)},
              "rollouts": [{"shape": s, "layout": d, "success": bool(r.success),
-                           "reason": r.verdict.reason, "steps": len(r.actions)}
-                          for (s, d), r in zip(pairs, results)],
+                           "reason": r.verdict.reason, "steps": len(r.actions),
+                           "message": r.verdict.details.get("message", ""),
+                           "grasp_offset_mm": o}
+                          for (s, d), r, o in zip(pairs, results, offsets_mm)],
+             "grasp_offset_mm": grasp_offset_summary(offsets_mm),
              "seconds": seconds, "rollouts_per_second": len(results) / seconds,
              "inference_ms_per_chunk": 1000 * float(np.median(
                  controller.inference_seconds[1:] or controller.inference_seconds))}

@@ -98,7 +98,8 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
         if progress:
             print(f"{folder}: {entry['success']}/{entry['total']}; per test object "
                   f"{entry['per_instance']} (of {len(demos)}), per layout {entry['per_layout']}; "
-                  f"failures {entry['reasons']}")
+                  f"failures {entry['reasons']}; grasp against the expert's (mm): "
+                  f"{entry['grasp_offset_mm']}")
         figure_clouds = figure_clouds or [cloud for cloud, _ in observed[0]]
     if figure_clouds:
         rollout_figure(figure_clouds, out / "rollout.png")

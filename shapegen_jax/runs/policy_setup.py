@@ -35,7 +35,7 @@ import jax
 
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import DatasetError
-from shapegen_jax.evaluation.closed_loop import evaluate_policy
+from shapegen_jax.evaluation.closed_loop import evaluate_policy, grasp_offset_summary
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.source import write_source_zarr
 from shapegen_jax.models.policy import PolicyModelConfig
@@ -259,7 +259,8 @@ def evaluated_cell(folders: dict[tuple[str, int], Path], policy: str,
     """Every seed's `policy` (folders from trained_policies) on one table cell, each
     judged through cached_evaluation (cache rollouts_dir/<stem>_<policy>_<seed>.json).
     Returns (the cell summed over seeds: {success, total, per_instance, per_seed,
-    reasons: failure reason -> count}, each seed's entry)."""
+    reasons: failure reason -> count, grasp_offset_mm: closed_loop.grasp_offset_summary
+    over every seed's rollouts}, each seed's entry)."""
     entries = []
     for seed in config.seeds:
         entry = cached_evaluation(folders[(policy, seed)], cases, views, shape_names,
@@ -276,4 +277,7 @@ def evaluated_cell(folders: dict[tuple[str, int], Path], policy: str,
             "per_instance": [int(sum(v)) for v in zip(*(e["per_instance"] for e in entries))],
             "per_seed": [int(e["success"]) for e in entries],
             "reasons": {k: failed.count(k) for k in sorted(set(failed))}}
+    rollouts = [r for e in entries for r in e["rollouts"]]
+    if all("grasp_offset_mm" in r for r in rollouts):  # cells judged before it had none
+        cell["grasp_offset_mm"] = grasp_offset_summary([r["grasp_offset_mm"] for r in rollouts])
     return cell, entries

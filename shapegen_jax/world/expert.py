@@ -238,6 +238,12 @@ def kettle_handle_grasp(shape: ProceduralShape) -> tuple[np.ndarray, float, floa
     return grasp, open_width, closed
 
 
+def task_grasp(task: str, shape: ProceduralShape) -> tuple[np.ndarray, float, float]:
+    """The expert's grasp for `task` on shape: the mug's rim for the hang tasks, the
+    kettle's handle otherwise. Returns (G [4, 4], open width, closed width)."""
+    return (mug_rim_grasp if task in ("hang_mug", "hang_mug_hard") else kettle_handle_grasp)(shape)
+
+
 # --------------------------------------------------------------------------- goals
 
 
@@ -357,7 +363,7 @@ def expert_hang(task: str, mug: ProceduralShape, rng: np.random.Generator,
     else:
         yaw = rng.choice([-1.0, 1.0]) * rng.uniform(np.deg2rad(100), np.deg2rad(160))
     start = standing_pose(rng.uniform(0.42, 0.60), rng.uniform(-0.18, 0.0), yaw)
-    grasp, open_width, closed = mug_rim_grasp(mug)
+    grasp, open_width, closed = task_grasp(task, mug)
     hang = hang_pose(mug, rack)
     exit_distance = rack.peg_length - HANG_DISTANCE + PEG_EXIT_MARGIN
     prehang = _translate(hang, exit_distance * rack.peg_direction)
@@ -384,7 +390,7 @@ def expert_serve(kettle: ProceduralShape, rng: np.random.Generator, time_scale: 
     start = standing_pose(rng.uniform(0.46, 0.60), rng.uniform(-0.24, -0.14), yaw)
     goal_yaw = yaw + np.deg2rad(90.0) + rng.uniform(-0.25, 0.25)
     goal = standing_pose(block.position[0], block.position[1], goal_yaw, block.top_height)
-    grasp, open_width, closed = kettle_handle_grasp(kettle)
+    grasp, open_width, closed = task_grasp("serve_kettle", kettle)
 
     path = _Path(HOME, W.MAX_WIDTH, time_scale)
     attach = _grasp_and_lift(path, start, grasp, open_width, closed)
@@ -414,7 +420,7 @@ def expert_pour(kettle: ProceduralShape, mug: ProceduralShape, rng: np.random.Ge
                              rng.uniform(-np.pi, np.pi))
     yaw = 0.5 * np.pi + rng.uniform(-0.35, 0.35)       # spout toward +y, the mug's side
     start = standing_pose(rng.uniform(0.46, 0.58), rng.uniform(-0.20, -0.10), yaw)
-    grasp, open_width, closed = kettle_handle_grasp(kettle)
+    grasp, open_width, closed = task_grasp("pour_water", kettle)
 
     orifice = np.asarray(kettle.metadata["spout_orifice_center"], float)
     rim = T.apply(mug_pose, np.asarray(mug.metadata["rim_center"], float)[None])[0]
