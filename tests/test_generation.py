@@ -12,6 +12,7 @@ import trimesh
 import zarr
 
 from shapegen_jax.demo import load_demo
+from shapegen_jax.evaluation.closed_loop import stored_generation
 from shapegen_jax.generation import (EpisodeWriter, align_rigid, align_simple,
                                      anchor_offsets, composite_frames, correct_actions,
                                      correct_actions_matrix, coverage, downsample,
@@ -25,6 +26,7 @@ from shapegen_jax.generation.source import write_source_zarr
 from shapegen_jax.generation.substitution import Substitution, attach_anchor, mapped_point_sets
 from shapegen_jax.geometry import se3
 from shapegen_jax.geometry.raycast import ObjectRenderer
+from shapegen_jax.policy.dataset import zarr_table_margin
 from shapegen_jax.runs import generate, import_demo
 from shapegen_jax.runs.make_demo import make_demos
 from shapegen_jax.runs.workspace import Workspace, quick_config
@@ -624,3 +626,7 @@ def test_table_margin_crops_the_table(pour_demo, tmp_path):
     low = zarr.open(str(kept), mode="r")["data/point_cloud"][:][..., 2]
     high = zarr.open(str(cropped), mode="r")["data/point_cloud"][:][..., 2]
     assert np.mean(low < 0.005) > 0.3 and np.all(high > 0.005 - 1e-6)
+    # The zarr records its crop, so a policy's rollouts sample their frames the same way.
+    assert zarr_table_margin(kept) == 0.0 and zarr_table_margin(cropped) == 0.005
+    assert stored_generation({"stored_points": 64, "table_margin": zarr_table_margin(
+        cropped)}) == GenerationConfig(num_points=64, table_margin=0.005)

@@ -194,7 +194,16 @@ def grasp_offset_summary(offsets_mm: Sequence) -> dict:
             "horizontal_median": float(np.median(np.linalg.norm(found[:, :2], axis=1)))}
 
 
-def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_points: int,
+def stored_generation(record: dict) -> GenerationConfig:
+    """How the zarrs a policy trained on sampled their clouds, from its policy.json:
+    the rollouts must sample rendered frames the same way (the point count, and the
+    crop above the table before sampling). Records without them: 8192 points, the
+    table kept (generate.py's defaults)."""
+    return GenerationConfig(num_points=int(record.get("stored_points", 8192)),
+                            table_margin=float(record.get("table_margin", 0.0)))
+
+
+def evaluate_policy(policy: Policy, observation: ObservationConfig, stored: GenerationConfig,
                     cases: Sequence[RolloutCase], views: Sequence[CameraView],
                     shape_names: Sequence, layout_names: Sequence, key: jax.Array,
                     depth_noise: float = 0.0, gripper_deadband: float = 0.0
@@ -203,9 +212,9 @@ def evaluate_policy(policy: Policy, observation: ObservationConfig, stored_point
     each rollout observed: PolicyController.observed). The entry has success and
     total, per_instance and per_layout successes, failure reasons, every rollout's
     verdict, rollouts per second and the median inference ms per chunk (the first
-    call, which compiles, left out)."""
-    generation = GenerationConfig(num_points=int(stored_points))
-    controller = PolicyController(policy, observation, generation, views, key, depth_noise,
+    call, which compiles, left out). stored: how the training zarrs sampled their
+    clouds (stored_generation)."""
+    controller = PolicyController(policy, observation, stored, views, key, depth_noise,
                                   gripper_deadband)
     began = time.perf_counter()
     results = run_rollouts(cases, controller, policy.obs_horizon, policy.n_action_steps)

@@ -37,7 +37,8 @@ def source_points(demo, config: GenerationConfig) -> np.ndarray:
 def write_source_zarr(demos: Sequence, path: str | Path, config: GenerationConfig,
                       action_is_next: bool = True) -> Path:
     """Writes one episode per demo (metadata: the demo folder, "source": true)."""
-    writer = EpisodeWriter(path, num_points=config.num_points, action_is_next=action_is_next)
+    writer = EpisodeWriter(path, num_points=config.num_points, action_is_next=action_is_next,
+                           table_margin=config.table_margin)
     for demo in demos:
         writer.add_episode(source_points(demo, config), demo.actions, demo.gripper,
                            {"source_demo": str(demo.root), "source": True})

@@ -6,7 +6,8 @@ Layout (zarr v2, blosc zstd compression):
     data/state        [T, 10]  float32    robot state at frame t (see below)
     data/action       [T, 10]  float32    commanded pose (see below)
     meta/episode_ends [E]      int64      cumulative frame counts (DP3's ReplayBuffer)
-    .zattrs           {"state_layout", "action_layout", "episodes": [per-episode metadata]}
+    .zattrs           {"state_layout", "action_layout", "table_margin",
+                       "episodes": [per-episode metadata]}
 
 A pose row is [x, y, z, r11, r21, r31, r12, r22, r32, width]: the end-effector position
 in the base frame (metres), the first two columns of its rotation matrix (the continuous
@@ -91,10 +92,13 @@ class EpisodeWriter:
     def __init__(self, path: Path | str, num_points: int, append: bool = False,
                  chunk_frames: int = 100, action_is_next: bool = True,
                  compression_level: int = 3, state_key: str = "state",
-                 action_mode: str = "absolute"):
+                 action_mode: str = "absolute", table_margin: float = 0.0):
         """path: the .zarr directory; append: keep the episodes already there (a partial
         last episode, from a crash, is cut off), else start a new store.
-        chunk_frames: frames per zarr chunk. state_key, action_mode: module docstring."""
+        chunk_frames: frames per zarr chunk. state_key, action_mode: module docstring.
+        table_margin: the crop above the table top the clouds were sampled after
+        (GenerationConfig.table_margin), recorded in .zattrs so that a policy's rollouts
+        sample their frames the same way."""
         if state_key not in STATE_KEYS:
             raise GenerationError(f"state_key: '{state_key}' unknown; use "
                                   + " or ".join(STATE_KEYS))
@@ -125,7 +129,8 @@ class EpisodeWriter:
             self.root.attrs.update({
                 "state_layout": POSE_LAYOUT, "state_key": state_key, "action_mode": action_mode,
                 "action_layout": DELTA_LAYOUT if action_mode == "delta" else POSE_LAYOUT,
-                "action_is_next": action_is_next, "episodes": []})
+                "action_is_next": action_is_next, "table_margin": float(table_margin),
+                "episodes": []})
         elif (self.root.attrs.get("state_key", "state"), self.root.attrs.get(
                 "action_mode", "absolute")) != (state_key, action_mode):
             raise GenerationError(f"{self.path}: holds state_key/action_mode "

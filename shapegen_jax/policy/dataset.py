@@ -136,6 +136,12 @@ def read_zarr(path: str | Path, absolute_actions: bool = True
     return points, state.astype(np.float32), action.astype(np.float32), ends
 
 
+def zarr_table_margin(path: str | Path) -> float:
+    """The crop above the table the zarr's clouds were sampled after (its .zattrs
+    "table_margin", written by generation/writer.py; 0, the table kept, when absent)."""
+    return float(zarr.open_group(str(path), mode="r").attrs.get("table_margin", 0.0))
+
+
 def policy_points(clouds: np.ndarray, config: ObservationConfig, seed: int = 0) -> np.ndarray:
     """Observation processing (module docstring): clouds [T, M, 3] base frame ->
     [T, N_pol, 3] float32."""

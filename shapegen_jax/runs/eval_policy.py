@@ -23,7 +23,8 @@ import jax
 
 from shapegen_jax.errors import ConfigError, MissingInputError
 from shapegen_jax.evaluation.closed_loop import (evaluate_policy, rollout_cases,
-                                                 rollout_figure, write_rollouts)
+                                                 rollout_figure, stored_generation,
+                                                 write_rollouts)
 from shapegen_jax.evaluation.heldout import task_test_shapes
 from shapegen_jax.policy.store import POLICY_FILE, load_policy, policy_record
 from shapegen_jax.runs import inputs
@@ -90,7 +91,7 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
     for folder in folders:
         policy, observation = load_policy(folder, config.inference_steps or None)
         entry, observed = evaluate_policy(
-            policy, observation, int(policy_record(folder).get("stored_points", 8192)), cases,
+            policy, observation, stored_generation(policy_record(folder)), cases,
             views, [s.seed for s in shapes], [d.name for d in demos],
             jax.random.PRNGKey(config.seed), gripper_deadband=config.gripper_deadband)
         metrics["policies"][folder.name] = entry

@@ -218,7 +218,8 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
     dataset = ShardedDataset(zarr_path, units, run_fingerprint(config, jobs),
                              dict(num_points=config.num_points,
                                   action_is_next=config.action_is_next,
-                                  state_key=config.state_key, action_mode=config.action_mode))
+                                  state_key=config.state_key, action_mode=config.action_mode,
+                                  table_margin=config.table_margin))
     if process_group.is_primary:
         dataset.open(create=True)
         if not config.share:  # an interrupted run's reports; this run writes its own

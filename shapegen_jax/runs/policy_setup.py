@@ -35,11 +35,13 @@ import jax
 
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import DatasetError
-from shapegen_jax.evaluation.closed_loop import evaluate_policy, grasp_offset_summary
+from shapegen_jax.evaluation.closed_loop import (evaluate_policy, grasp_offset_summary,
+                                                 stored_generation)
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.source import write_source_zarr
 from shapegen_jax.models.policy import PolicyModelConfig
-from shapegen_jax.policy.dataset import ObservationConfig, load_episodes, read_zarr
+from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, read_zarr,
+                                         zarr_table_margin)
 from shapegen_jax.policy.population import Member, train_population
 from shapegen_jax.policy.store import load_policy, policy_record, save_policy
 from shapegen_jax.runs import generate, inputs
@@ -84,6 +86,7 @@ class PolicyDataConfig:
 
     num_demos: int = 5  # source demos <task>_0 .. (recorded if missing): the layouts.
     stored_points: int = 1024  # points per frame of the table's zarrs (generate.py's --num_points).
+    table_margin: float = 0.005  # m: the zarrs and the rollouts drop the table top before sampling those points (GenerationConfig.table_margin); 0 keeps it (then 71-111 of 1024 lie above it).
     generation_scales: tuple[float, ...] = (0.8, 1.0, 1.2)  # bbox scales of the generated shapes.
     seeds: tuple[int, ...] = (0, 1)  # policies per data set, trained as one population.
     observation: ObservationConfig = ObservationConfig()  # what the policies see.
@@ -101,11 +104,12 @@ class TaskData:
     zarrs: dict[str, list[Path]]
 
 
-def _source_current(path: Path, points: int, num_demos: int) -> bool:
+def _source_current(path: Path, points: int, num_demos: int, table_margin: float) -> bool:
     if not (path / ".zgroup").is_file():
         return False
     clouds, _, _, ends = read_zarr(path)
-    return int(clouds.shape[1]) == points and len(ends) == num_demos
+    return (int(clouds.shape[1]) == points and len(ends) == num_demos
+            and zarr_table_margin(path) == table_margin)
 
 
 def _generated_current(path: Path, request: generate.GenerateConfig) -> bool:
@@ -130,9 +134,10 @@ def task_data(config: PolicyDataConfig, workspace: Workspace, task: str,
     settings."""
     demos = inputs.source_demos(workspace, task, config.num_demos, progress=progress)
     source = workspace.generated(f"policy_{task}_source")
-    if not _source_current(source, config.stored_points, len(demos)):
+    if not _source_current(source, config.stored_points, len(demos), config.table_margin):
         write_source_zarr([load_demo(d) for d in demos], source,
-                          GenerationConfig(num_points=config.stored_points))
+                          GenerationConfig(num_points=config.stored_points,
+                                           table_margin=config.table_margin))
     zarrs = {"source": [source]}
     for variant in variants:
         name = f"policy_{task}" if variant == "shapegen" else f"policy_{task}_{variant}"
@@ -146,7 +151,8 @@ def generated_zarrs(config: PolicyDataConfig, workspace: Workspace, demos: Seque
     """generated/<name>_<i>: ShapeGen's episodes from each demo (generate.run with
     `request`'s GenerateConfig fields, at config's points and scales unless given),
     each made when missing or made with other settings."""
-    request = {"scales": config.generation_scales, **request}
+    request = {"scales": config.generation_scales, "table_margin": config.table_margin,
+               **request}
     generated = []
     for index, demo in enumerate(demos):
         path = workspace.generated(f"{name}_{index}")
@@ -180,6 +186,8 @@ def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
             and record.get("sources") == [str(p) for p in sources]
             and record.get("data_key") == key
             and record.get("observation") == to_dict(config.observation)
+            # The data key covers states and actions, not the clouds a crop changes.
+            and record.get("table_margin", 0.0) == config.table_margin
             and record.get("inference_steps") == config.inference_steps)
 
 
@@ -223,6 +231,7 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
         save_policy(folders[(name, seed)], policy, config.observation,
                     episodes[name].state.shape[1], seed, [str(p) for p in data.zarrs[name]],
                     {"fit": to_dict(config.fit), "stored_points": config.stored_points,
+                     "table_margin": config.table_margin,
                      "data_key": keys_of[name],
                      # The population's training time, shared out: what a table reports
                      # when it reuses the policy.
@@ -244,8 +253,7 @@ def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_
         if cached.get("key") == key:
             return cached["entry"]
     policy, observation = load_policy(folder)
-    entry, _ = evaluate_policy(policy, observation,
-                               int(record["stored_points"]), cases, views,
+    entry, _ = evaluate_policy(policy, observation, stored_generation(record), cases, views,
                                shape_names, layout_names, jax.random.PRNGKey(seed),
                                gripper_deadband=gripper_deadband)
     save_json({"key": key, "entry": entry}, cache_file)

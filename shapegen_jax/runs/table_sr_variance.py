@@ -25,7 +25,8 @@ import jax
 import numpy as np
 
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.evaluation.closed_loop import evaluate_policy, jittered, rollout_cases
+from shapegen_jax.evaluation.closed_loop import (evaluate_policy, jittered, rollout_cases,
+                                                 stored_generation)
 from shapegen_jax.evaluation.heldout import task_test_shapes
 from shapegen_jax.policy.store import load_policy, policy_record
 from shapegen_jax.runs.eval_policy import POLICY_TEST_FIRST_SEED
@@ -103,7 +104,7 @@ def run(config: TableSRVarianceConfig, workspace: Workspace = Workspace(),
         folder = folders[(policy_name, seed)]
         policy, observation = load_policy(folder)
         entry, _ = evaluate_policy(
-            policy, observation, int(policy_record(folder)["stored_points"]), resets,
+            policy, observation, stored_generation(policy_record(folder)), resets,
             views * config.repeats, list(range(config.repeats)), [f"{s}/{d}" for s, d in positions],
             jax.random.PRNGKey(config.seed), config.depth_noise, config.policy.gripper_deadband)
         per_repeat = np.array([[r["success"] for r in entry["rollouts"][k * len(cases):

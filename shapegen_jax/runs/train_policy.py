@@ -22,7 +22,7 @@ import numpy as np
 
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, read_zarr,
-                                         window_indices)
+                                         window_indices, zarr_table_margin)
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.policy.population import Member, train_population
 from shapegen_jax.policy.store import save_policy
@@ -131,7 +131,8 @@ def run(config: TrainPolicyConfig, workspace: Workspace = Workspace(),
                 policy, episodes, heldout, jax.random.PRNGKey(seed))
         folder = save_policy(out / f"seed_{seed}", policy, config.observation,
                              episodes.state.shape[1], seed, [str(p) for p in paths],
-                             {"fit": dataclasses.asdict(fit), "stored_points": stored_points})
+                             {"fit": dataclasses.asdict(fit), "stored_points": stored_points,
+                              "table_margin": zarr_table_margin(paths[0])})
         entry["folder"] = str(folder)
         metrics["policies"][str(seed)] = entry
     results = config.results_dir(workspace)
