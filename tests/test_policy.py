@@ -355,8 +355,12 @@ def test_writer_state_key_and_delta_actions(tmp_path):
     np.testing.assert_allclose(delta[:-1, 9], widths[1:], atol=1e-7)
     with pytest.raises(DatasetError, match="action_mode delta: this policy predicts absolute"):
         read_zarr(tmp_path / "d.zarr")
-    with pytest.raises(GenerationError, match="cannot append agent_pos/absolute"):
+    with pytest.raises(GenerationError, match="cannot append agent_pos/absolute/0.0"):
         EpisodeWriter(tmp_path / "d.zarr", 8, append=True, state_key="agent_pos")
+    # Nor with another crop above the table than the store's clouds were sampled after.
+    with pytest.raises(GenerationError, match="cannot append agent_pos/delta/0.005"):
+        EpisodeWriter(tmp_path / "d.zarr", 8, append=True, state_key="agent_pos",
+                      action_mode="delta", table_margin=0.005)
     EpisodeWriter(tmp_path / "a.zarr", 8, state_key="agent_pos").add_episode(points, poses, widths)
     _, state, _, _ = read_zarr(tmp_path / "a.zarr")
     np.testing.assert_allclose(state, pose_rows(poses, widths))

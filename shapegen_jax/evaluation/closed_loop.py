@@ -175,8 +175,8 @@ def grasp_offset(case: RolloutCase, result) -> np.ndarray | None:
     [3] m in the base frame. None when the object was never grasped, or is scaled (the
     expert grasps a shape at fixed depths, so a scaled shape's grasp is not its grasp
     scaled). A continuous measure of the precision that success alone hides: measured
-    on hang_mug, the tables' policies closed on the mug 26-40 mm below the expert's
-    grasp height (README, "Policies")."""
+    on hang_mug, the tables' policies closed on the mug a median 19-29 mm below the
+    expert's grasp height (README, "Policies")."""
     attach = result.verdict.attach
     if attach is None or case.obj.scale != 1.0:
         return None

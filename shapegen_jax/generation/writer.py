@@ -132,11 +132,13 @@ class EpisodeWriter:
                 "action_is_next": action_is_next, "table_margin": float(table_margin),
                 "episodes": []})
         elif (self.root.attrs.get("state_key", "state"), self.root.attrs.get(
-                "action_mode", "absolute")) != (state_key, action_mode):
-            raise GenerationError(f"{self.path}: holds state_key/action_mode "
+                "action_mode", "absolute"), float(self.root.attrs.get("table_margin", 0.0))
+              ) != (state_key, action_mode, float(table_margin)):
+            raise GenerationError(f"{self.path}: holds state_key/action_mode/table_margin "
                                   f"{self.root.attrs.get('state_key', 'state')}/"
-                                  f"{self.root.attrs.get('action_mode', 'absolute')}; cannot "
-                                  f"append {state_key}/{action_mode}")
+                                  f"{self.root.attrs.get('action_mode', 'absolute')}/"
+                                  f"{self.root.attrs.get('table_margin', 0.0)}; cannot "
+                                  f"append {state_key}/{action_mode}/{table_margin}")
         self._truncate_partial()
 
     def _truncate_partial(self) -> None:
