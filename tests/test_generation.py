@@ -29,6 +29,7 @@ from shapegen_jax.geometry.raycast import ObjectRenderer
 from shapegen_jax.policy.dataset import zarr_table_margin
 from shapegen_jax.runs import generate, import_demo
 from shapegen_jax.runs.make_demo import make_demos
+from shapegen_jax.runs.policy_setup import data_key
 from shapegen_jax.runs.workspace import Workspace, quick_config
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
@@ -630,3 +631,5 @@ def test_table_margin_crops_the_table(pour_demo, tmp_path):
     assert zarr_table_margin(kept) == 0.0 and zarr_table_margin(cropped) == 0.005
     assert stored_generation({"stored_points": 64, "table_margin": zarr_table_margin(
         cropped)}) == GenerationConfig(num_points=64, table_margin=0.005)
+    # Same states and actions, other clouds: other training data (policies are retrained).
+    assert data_key([kept]) != data_key([cropped])

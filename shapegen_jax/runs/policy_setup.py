@@ -172,8 +172,14 @@ def policy_folder(workspace: Workspace, table: str, task: str, policy: str, seed
 
 def data_key(zarrs: Sequence[Path]) -> str:
     """What identifies a policy's training data: every zarr's states, actions and
-    episode ends (a zarr regenerated at the same path gets a new key)."""
-    return content_key(*[read_zarr(p)[1:] for p in zarrs])
+    episode ends, and its clouds' shape and first and last frames (a zarr regenerated
+    at the same path gets a new key, also when only its clouds changed, as a new crop
+    above the table changes them; so does the orbax run its training resumes)."""
+    def identity(path):
+        points, state, action, ends = read_zarr(path)
+        return points.shape, points[0], points[points.shape[0] - 1], state, action, ends
+
+    return content_key(*[identity(p) for p in zarrs])
 
 
 def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
@@ -186,8 +192,6 @@ def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
             and record.get("sources") == [str(p) for p in sources]
             and record.get("data_key") == key
             and record.get("observation") == to_dict(config.observation)
-            # The data key covers states and actions, not the clouds a crop changes.
-            and record.get("table_margin", 0.0) == config.table_margin
             and record.get("inference_steps") == config.inference_steps)
 
 
