@@ -47,8 +47,11 @@ from shapegen_jax.policy.store import load_policy, policy_record, save_policy
 from shapegen_jax.runs import generate, inputs
 from shapegen_jax.runs.workspace import Workspace
 from shapegen_jax.training.fit_policy import PolicyFitConfig
-from shapegen_jax.utils.cache import content_key
+from shapegen_jax.utils.cache import code_digest, content_key
 from shapegen_jax.utils.config_flags import save_json, to_dict
+
+# The code that judges a rollout (its import closure keys the cached cells).
+CLOSED_LOOP_MODULE = evaluate_policy.__module__
 
 POLICIES = ("source", "shapegen")
 # Generation variants a policy can train on: ShapeGen ("shapegen") and the paper's
@@ -247,11 +250,14 @@ def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_
                       Sequence, cache_file: Path, seed: int = 0,
                       gripper_deadband: float = 0.0) -> dict:
     """evaluate_policy's entry for the policy in `folder` on a cell, from cache_file
-    when it was judged for this policy record, cell and gripper driver."""
+    when it was judged for this policy record, cell and gripper driver, by this closed
+    loop's code (evaluation/closed_loop.py and all it imports: a changed driver or
+    world rule judges the cell again instead of reprinting the old verdicts)."""
     record = policy_record(folder)
     key = content_key(json.dumps(record, sort_keys=True),
                       [str(s) for s in shape_names], [str(d) for d in layout_names],
-                      [c.max_steps for c in cases], seed, float(gripper_deadband))
+                      [c.max_steps for c in cases], seed, float(gripper_deadband),
+                      code_digest(CLOSED_LOOP_MODULE))
     if cache_file.is_file():
         cached = json.loads(cache_file.read_text())
         if cached.get("key") == key:
