@@ -21,6 +21,7 @@ from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
 from shapegen_jax.policy.dataset import relative_anchor
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.training.fit_policy import apply_batch
+from shapegen_jax.utils import rng
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -73,8 +74,7 @@ def _sampler(model: PolicyModelConfig, steps: int):
 def predict_chunks(policy: Policy, points, state, key) -> jnp.ndarray:
     """points [B, To, N, 3], state [B, To, S] (raw) -> actions [B, Tp, A] (raw units,
     absolute whatever the policy's action frame)."""
-    noise = jax.random.normal(key, (points.shape[0], policy.horizon,
-                                    policy.model.action_dim), jnp.float32)
+    noise = rng.normal(key, (points.shape[0], policy.horizon, policy.model.action_dim))
     normalized = policy.state_normalizer.normalize(jnp.asarray(state, jnp.float32))
     x = _sampler(policy.model, policy.inference_steps)(
         policy.params, noise, jnp.asarray(points, jnp.float32), normalized)

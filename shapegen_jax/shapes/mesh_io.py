@@ -146,6 +146,13 @@ def _read_scene(path: Path) -> trimesh.Scene:
             return trimesh.load_scene(str(path), process=False, skip_materials=True)
 
 
+# The meshes load_mesh read last, by (resolved path, mtime, size, clean): a run reads a
+# demo's object meshes several times (its tasks, replays and generation each load the
+# demo), and parsing a 115k-vertex OBJ takes about a second. An edited file is read again.
+LOADED_MESHES_KEPT = 16
+_LOADED: dict[tuple, trimesh.Trimesh] = {}
+
+
 def load_mesh(path: str | os.PathLike, clean: bool = True) -> trimesh.Trimesh:
     """Loads a mesh file (OBJ, PLY, STL, GLB/GLTF, OFF) as ONE triangle mesh, in the
     file's own coordinates and units.
@@ -161,15 +168,24 @@ def load_mesh(path: str | os.PathLike, clean: bool = True) -> trimesh.Trimesh:
     """
     path = Path(path)
     _check_file(path)
-    try:
-        scene = _read_scene(path)
-    except Exception as error:  # noqa: BLE001 - one clear line instead of a deep traceback
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise MeshLoadError(f"{path}: cannot be read as a mesh ({reason})") from None
-    mesh = _scene_to_mesh(scene)
-    if mesh is None:
-        raise MeshLoadError(f"{path}: contains no triangles (empty or not a mesh file)")
-    return _validated(mesh, path, clean)
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size, clean)
+    if key not in _LOADED:
+        try:
+            scene = _read_scene(path)
+        except Exception as error:  # noqa: BLE001 - one clear line instead of a deep traceback
+            reason = (str(error).strip().splitlines()[0] if str(error).strip()
+                      else type(error).__name__)
+            raise MeshLoadError(f"{path}: cannot be read as a mesh ({reason})") from None
+        mesh = _scene_to_mesh(scene)
+        if mesh is None:
+            raise MeshLoadError(f"{path}: contains no triangles (empty or not a mesh file)")
+        _LOADED[key] = _validated(mesh, path, clean)
+        while len(_LOADED) > LOADED_MESHES_KEPT:
+            del _LOADED[next(iter(_LOADED))]
+    # A copy: callers move and rescale what they get.
+    return _LOADED[key].copy()
+
 
 
 def _validated(mesh: trimesh.Trimesh, source: str | os.PathLike,

@@ -37,6 +37,7 @@ from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
 from shapegen_jax.training import checkpoint
 from shapegen_jax.training.loop import OnChunk, Objective, Schedule, TrainResult, train
+from shapegen_jax.utils import rng
 from shapegen_jax.utils.config_flags import to_dict
 
 CONSISTENCY_TIMES = 10  # t in {0, 0.1, ..., 0.9}
@@ -156,7 +157,7 @@ def policy_objective(config: PolicyFitConfig, num_points: int, state_dim: int) -
         dt = jnp.concatenate([jnp.zeros(F), jax.random.uniform(k_dt, (B - F,))])
         return {"points": data["points"][obs], "state": data["state"][obs],
                 "actions": data["chunks"][pick],
-                "noise": jax.random.normal(k_noise, (B, Tp, A)),
+                "noise": rng.normal(k_noise, (B, Tp, A)),
                 "t": jnp.concatenate([flow_t, consistency_t]).astype(jnp.float32),
                 "dt": dt.astype(jnp.float32)}
 

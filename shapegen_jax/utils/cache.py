@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import hashlib
 import importlib.util
 import json
@@ -92,13 +93,25 @@ def import_closure(*names: str) -> list[Path]:
         files[name] = path
         if "." in name:  # importing a module runs its package's __init__ first
             todo.append(name.rsplit(".", 1)[0])
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Import):
-                todo += [a.name for a in node.names if a.name.split(".")[0] == package]
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and (
-                    node.module or "").split(".")[0] == package:
-                todo += [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        stat = path.stat()
+        todo += [n for n in _imported_names(path, stat.st_mtime_ns, stat.st_size)
+                 if n.split(".")[0] == package]
     return sorted(files.values())
+
+
+@functools.lru_cache(maxsize=None)
+def _imported_names(path: Path, mtime_ns: int, size: int) -> tuple[str, ...]:
+    """Every absolute import of the file at `path`: "a.b" for `import a.b`, and "a.b"
+    plus "a.b.name" for `from a.b import name`. Memoised on the file's mtime and size:
+    parsing is most of a code_digest (about 0.5 s for the closed loop's closure), which
+    every cached table cell asks for; an edited file is parsed again."""
+    names: list[str] = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names += [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+    return tuple(names)
 
 
 def code_digest(*names: str) -> str:
