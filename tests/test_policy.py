@@ -27,6 +27,7 @@ from shapegen_jax.runs import eval_policy
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import (PolicyData, PolicyFitConfig, fit_policies,
                                               policy_objective, stack_population)
+from shapegen_jax.training.loop import bucket_length
 from shapegen_jax.world import expert as E
 from shapegen_jax.world import scene as W
 from shapegen_jax.world.predicates import REASONS
@@ -205,7 +206,7 @@ def test_padded_rows_sample_only_their_own_windows():
     own count, so the padding never reaches a batch."""
     short, long = tiny_data(0, frames=12), tiny_data(1, frames=30)
     stacked = stack_population([short, long])
-    assert stacked["windows"].shape[1] == len(long.windows)
+    assert stacked["windows"].shape[1] == bucket_length(len(long.windows))
     objective = policy_objective(TINY_FIT, 16, 10)
     row = {name: value[0] for name, value in stacked.items()}
     sample = jax.jit(objective.sample)

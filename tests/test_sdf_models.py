@@ -12,7 +12,7 @@ from shapegen_jax.errors import CheckpointError, ConfigError
 from shapegen_jax.evaluation.reconstruction import chamfer_and_normals, extract_meshes
 from shapegen_jax.models.hash_grid import HashGridEncoding, level_layout
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model
-from shapegen_jax.training import checkpoint as checkpoint_lib
+from shapegen_jax.training import checkpoint as checkpoint_lib, loop
 from shapegen_jax.training.fit_sdf import (SDFFitConfig, evaluate_sdf, fit_sdfs, shape_keys,
                                            stack_samples)
 
@@ -188,3 +188,18 @@ def test_fit_recovers_a_sphere():
     sphere.apply_translation([0.5, 0.5, 0.5])
     chamfer, consistency = chamfer_and_normals(mesh, sphere, num_points=5000)
     assert chamfer < 0.01 and consistency > 0.95
+
+
+def test_fit_never_reads_the_padding():
+    """stack_samples pads each shape to a bucket length; NaN in every padded row leaves
+    the fit as it is (a batch that drew one would make the loss NaN)."""
+    sets, data, keys = _two_spheres()
+    assert data.points.shape[1] == loop.bucket_length(4000) > 4000
+    rows = np.arange(data.points.shape[1])[None, :] >= np.asarray(data.counts)[:, None]
+    poisoned = stack_samples([s[0] for s in sets], [s[1] for s in sets])
+    poisoned.points = jnp.where(rows[..., None], jnp.nan, poisoned.points)
+    poisoned.sdf = jnp.where(rows, jnp.nan, poisoned.sdf)
+    config = _tiny_fit_config()
+    clean = fit_sdfs(data, keys, config, progress=False)
+    dirty = fit_sdfs(poisoned, keys, config, progress=False)
+    np.testing.assert_array_equal(clean.losses, dirty.losses)

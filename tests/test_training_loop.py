@@ -146,3 +146,11 @@ def test_sharded_over_four_devices_equals_one_device(run_on_four_devices):
     for i, leaf in enumerate(_leaves(single.params)):
         assert sharded[f"arr_{i}"].shape[0] == 3  # the padding model was dropped
         np.testing.assert_allclose(sharded[f"arr_{i}"], leaf, rtol=1e-6, atol=1e-7)
+
+
+def test_bucket_length_is_a_short_ladder_above_n():
+    lengths = [loop.bucket_length(n) for n in range(1, 5000)]
+    assert all(n <= b <= max(1.5 * n, 2) for n, b in zip(range(1, 5000), lengths))
+    assert lengths == sorted(lengths)
+    assert len(set(lengths)) <= 2 * 13 + 2   # two rungs an octave
+    assert loop.bucket_length(42349) == loop.bucket_length(35126) == 49152

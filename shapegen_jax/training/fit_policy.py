@@ -36,7 +36,8 @@ import optax
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig
 from shapegen_jax.training import checkpoint
-from shapegen_jax.training.loop import OnChunk, Objective, Schedule, TrainResult, train
+from shapegen_jax.training.loop import (OnChunk, Objective, Schedule, TrainResult,
+                                        bucket_length, train)
 from shapegen_jax.utils import rng
 from shapegen_jax.utils.config_flags import to_dict
 
@@ -204,10 +205,11 @@ class PolicyData:
 
 
 def stack_population(data: Sequence[PolicyData]) -> dict[str, np.ndarray]:
-    """P policies' data as stacked rows, each padded to the longest (padding frames and
-    windows are never sampled: a row samples below its own num_windows)."""
-    frames = max(len(d.state) for d in data)
-    windows = max(len(d.windows) for d in data)
+    """P policies' data as stacked rows, each padded to the bucket length of the longest
+    (loop.bucket_length; padding frames and windows are never sampled: a row samples
+    below its own num_windows)."""
+    frames = bucket_length(max(len(d.state) for d in data))
+    windows = bucket_length(max(len(d.windows) for d in data))
 
     def pad(array, length):
         extra = length - len(array)

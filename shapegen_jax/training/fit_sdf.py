@@ -69,10 +69,11 @@ class SDFTrainingData:
 
 
 def stack_samples(point_sets: list[np.ndarray], sdf_sets: list[np.ndarray]) -> SDFTrainingData:
-    """Pads per-shape samples ([N_k, 3], [N_k]) into one SDFTrainingData."""
+    """Pads per-shape samples ([N_k, 3], [N_k]) into one SDFTrainingData, N =
+    loop.bucket_length(max N_k)."""
     if not point_sets:
         raise ConfigError("no shapes to fit")
-    n = max(len(p) for p in point_sets)
+    n = loop.bucket_length(max(len(p) for p in point_sets))
     points = np.zeros((len(point_sets), n, 3), np.float32)
     sdf = np.zeros((len(point_sets), n), np.float32)
     for k, (p, s) in enumerate(zip(point_sets, sdf_sets)):

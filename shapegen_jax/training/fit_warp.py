@@ -268,6 +268,11 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         source_counts = np.full((num_warps,), num_samples, np.int32)
     source_counts = np.asarray(source_counts, np.int32)
     chex.assert_shape(source_counts, (num_warps,))
+    # Padded to the bucket length (loop.bucket_length): batches draw below the counts.
+    extra = loop.bucket_length(num_samples) - num_samples
+    pad = [(0, 0)] * (source_points.ndim - 2) + [(0, extra)]
+    source_points = np.pad(source_points, pad + [(0, 0)])
+    source_sdf = np.pad(source_sdf, pad)
 
     if config.coverage_weight > 0:
         if source_surface is None or target_surface is None:

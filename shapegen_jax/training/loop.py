@@ -159,6 +159,22 @@ def point_model_init(model) -> Callable:
     return lambda key: model.init(key, dummy)
 
 
+def bucket_length(n: int) -> int:
+    """The length a fit pads its per-sample data to, n rounded up to the next of 1, 1.5,
+    2, 3, 4, 6, 8, ... x a power of two (at most 1.5x the data). A fit draws its batches
+    below its real counts, so the padding is never read and the result is the same; but
+    fits whose data differ only a little in length (the GT samples of two libraries,
+    two policies' datasets) run one compiled chunk instead of compiling again, here and
+    through the persistent compilation cache. Compiling a fit's chunk takes 1 to 10 s on
+    the 2-core CPU."""
+    n = int(n)
+    if n <= 2:
+        return max(n, 1)
+    power = 1 << (n.bit_length() - 1)          # the largest power of two <= n
+    return power if n == power else (power + power // 2 if n <= power + power // 2
+                                     else 2 * power)
+
+
 def stack_trees(trees: list):
     """Stacks K pytrees on a new axis 0 (host-side, so no program is compiled per K)."""
     return jax.tree_util.tree_map(lambda *leaves: jnp.asarray(np.stack(leaves)), *trees)
