@@ -1,5 +1,6 @@
 """Correspondence baselines, the benchmark's metrics, and eval_correspondence.py --quick."""
 
+import dataclasses
 import json
 from pathlib import Path
 import subprocess
@@ -12,7 +13,8 @@ import trimesh
 from shapegen_jax.correspondence import (CPDConfig, FPFHConfig, PreparedShape, cpd, fpfh_nn,
                                          nonrigid_cpd, uniform_scaling)
 from shapegen_jax.correspondence.metrics import (SUMMARY_KEYS, balanced_accuracy,
-                                                 part_correct, point_errors)
+                                                 part_correct, point_errors,
+                                                 shared_surface_accuracy)
 from shapegen_jax.shapes import procedural
 from shapegen_jax.shapes.sources import from_procedural, from_trimesh
 
@@ -95,6 +97,35 @@ def test_point_errors_part_correct_and_balanced_accuracy_on_hand_built_cases():
     assert acc == 1.0 and set(per_part) == {0, 1}
 
 
+def test_shared_surface_accuracy_counts_a_lid_under_the_body_top():
+    """A box (part 0) whose top covers a thin lid (part 1) 0.2 mm under it, as kettle_4's
+    body top covers its lid. A lid point mapped exactly onto the outer surface above it
+    has the box's face nearest: nearest-face labels call it wrong, the shared surface
+    does not. A point on the box's side is the box's alone."""
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    lid = trimesh.creation.box((0.06, 0.06, 0.001))
+    lid.apply_translation((0, 0, 0.05 - 0.0002 - 0.0005))             # lid top at 0.0498
+    mesh = trimesh.util.concatenate([box, lid])
+    record = dataclasses.replace(from_trimesh(mesh, "boxed"), part_names=("box", "lid"),
+                                 face_parts=np.repeat([0, 1], [len(box.faces), len(lid.faces)]))
+    shape = PreparedShape(record)
+    lid_xy = np.array([[0.01, 0.0], [-0.02, 0.01]])
+    on_side = np.array([[0.05, 0.0, 0.0], [0.0, -0.05, 0.02]])
+    points = np.concatenate([np.c_[lid_xy, np.full(2, 0.0498)], on_side])
+    images = np.concatenate([np.c_[lid_xy, np.full(2, 0.05)], on_side])  # the outer surface
+    truth = shape.part_labels(points)
+    assert truth.tolist() == [1, 1, 0, 0]
+    assert shape.part_labels(images).tolist() == [0, 0, 0, 0]
+    near = shape.near_parts(images, tolerance=0.0005)
+    assert near.tolist() == [[True, True]] * 2 + [[True, False]] * 2
+    assert shape.near_parts(images, tolerance=0.0001)[:2].tolist() == [[True, False]] * 2
+    nearest, _ = balanced_accuracy(shape.part_labels(images), truth)
+    shared, per_part = shared_surface_accuracy(truth, near, labels=(0, 1))
+    assert nearest == 0.5 and shared == 1.0 and per_part == {0: 1.0, 1: 1.0}
+    # Mapped onto the box's side, a lid point is wrong under both.
+    assert shared_surface_accuracy(truth, near[[2, 3, 2, 3]], labels=(0, 1))[1][1] == 0.0
+
+
 def test_eval_correspondence_quick_writes_metrics(tmp_path):
     args = [sys.executable, str(ROOT / "experiments" / "eval_correspondence.py"), "--quick",
             f"--out_dir={tmp_path}", "--categories=mug"]
@@ -119,6 +150,11 @@ def test_eval_correspondence_quick_writes_metrics(tmp_path):
             assert 0 <= entry["kettle_part_transfer_acc"] <= 1
             real = metrics["real"]["methods"][name]
             assert real["kettle_balanced_acc"] == entry["kettle_part_transfer_acc"]
+            # A part a point's nearest face has is among the parts it lies on: sharing
+            # surfaces only ever adds to a part's accuracy.
+            for direction in real["kettle_directions"].values():
+                for part, value in direction["per_part"].items():
+                    assert direction["per_part_shared"][part] >= value - 1e-12, part
             # 1 source x 2 library mugs; every keypoint the meshes have is scored.
             assert real["mug_kp_err_mm_10cm_mean"] > 0
             assert {"rim_opposite", "handle_apex"} <= set(real["mug_per_keypoint"])

@@ -60,6 +60,7 @@ class PreparedShape:
     def __post_init__(self):
         self._samples: dict = {}
         self._scene = None
+        self._part_scenes = None
         self._field = None
 
     @property
@@ -111,6 +112,29 @@ class PreparedShape:
             raise ConfigError(f"{self.name}: shape has no part labels")
         _, faces = self.closest_points(points)
         return np.asarray(self.record.face_parts)[faces]
+
+    def near_parts(self, points: np.ndarray, tolerance: float) -> np.ndarray:
+        """Which parts' surfaces lie within `tolerance` (metres) of the nearest surface,
+        for each point [N, 3] (metres): [N, P] bool, P = len(record.part_names). A
+        point on one part's surface is near that part alone, unless another part's
+        surface runs within `tolerance` of it (a lid modelled under the body's top)."""
+        if self.record.face_parts is None:
+            raise ConfigError(f"{self.name}: shape has no part labels")
+        if self._part_scenes is None:
+            mesh, parts = self.record.mesh, np.asarray(self.record.face_parts)
+            self._part_scenes = []
+            for k in range(len(self.record.part_names)):
+                scene = o3d.t.geometry.RaycastingScene()
+                faces = np.asarray(mesh.faces)[parts == k]
+                if len(faces):
+                    scene.add_triangles(np.asarray(mesh.vertices, np.float32),
+                                        faces.astype(np.uint32))
+                self._part_scenes.append(scene if len(faces) else None)
+        query = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
+        distances = np.stack([np.full(len(query), np.inf) if scene is None else
+                              scene.compute_distance(query).numpy()
+                              for scene in self._part_scenes], 1)      # [N, P]
+        return distances <= distances.min(1, keepdims=True) + tolerance
 
 
 ShapeInput = Union[PreparedShape, ShapeRecord, ShapeLike]

@@ -44,11 +44,34 @@ def balanced_accuracy(predicted: np.ndarray, truth: np.ndarray,
     """
     predicted, truth = np.asarray(predicted), np.asarray(truth)
     labels = sorted(set(truth.tolist())) if labels is None else list(labels)
-    per_label = {int(k): float(np.mean(predicted[truth == k] == k))
-                 for k in labels if np.any(truth == k)}
+    return _per_label_mean(predicted == truth, truth, labels, "balanced_accuracy")
+
+
+def _per_label_mean(correct: np.ndarray, truth: np.ndarray, labels: Sequence[int],
+                    name: str) -> tuple[float, dict[int, float]]:
+    """(mean over labels of the share of a label's points that are correct, {label:
+    share}); a label with no true point is skipped."""
+    per_label = {int(k): float(np.mean(correct[truth == k])) for k in labels
+                 if np.any(truth == k)}
     if not per_label:
-        raise ConfigError("balanced_accuracy: no point carries any of the labels")
+        raise ConfigError(f"{name}: no point carries any of the labels")
     return float(np.mean(list(per_label.values()))), per_label
+
+
+def shared_surface_accuracy(truth: np.ndarray, target_parts: np.ndarray,
+                            labels: Sequence[int]) -> tuple[float, dict[int, float]]:
+    """Balanced part transfer where the target's parts share a surface: a point counts
+    as transferred when its true part is among the parts its image lies on
+    (target_parts, PreparedShape.near_parts on the target). Averaged per truth label.
+
+    truth: [N] int, the part of each point's own face on the source; target_parts:
+    [N, P] bool. Returns (balanced accuracy, {label: accuracy}) as balanced_accuracy.
+    The source keeps one label per point, so a point where the source's parts overlap
+    does not count for either part.
+    """
+    truth = np.asarray(truth)
+    correct = np.asarray(target_parts)[np.arange(len(truth)), truth]
+    return _per_label_mean(correct, truth, labels, "shared_surface_accuracy")
 
 
 def bbox_diagonal(record: ShapeRecord) -> float:

@@ -14,7 +14,12 @@ Real kettles (`kettle_mesh_dir`, part directories): part-label transfer, both wa
 The surface samples of one kettle carry the labels of their faces; each method maps
 them onto the other kettle, where the predicted label is that of the nearest face.
 Balanced accuracy: the mean over the parts (body, handle, lid, spout) of the share of
-a part's points that land on the same part. ShapeGen uses a 2-shape library of the two
+a part's points that land on the same part. The shared-surface accuracy counts a point
+as landed when its part is among the parts its image lies on, where an image lies on
+every part whose surface is within `kettle_shared_surface` of its nearest surface: the
+part files of a real model overlap (kettle_4's body has a top that covers its lid to
+within 0.5 mm on 86% of the lid's area, so a point mapped exactly onto that lid has the
+body's face nearest and counts as wrong by the nearest face). ShapeGen uses a 2-shape library of the two
 kettles (template S_0 = kettle_names[0], S_1 the other); for a -> b the source kettle a
 is plugged like a scan (its own warp W_a0) and mapped with the composite warp W_ab. So
 1 -> 0 is refine(W_10(x), S_0) and 0 -> 1 is refine(W_01(refine(W_00'(x), S_0)), S_1),
@@ -33,7 +38,8 @@ from shapegen_jax.correspondence.baselines import PreparedShape
 from shapegen_jax.correspondence.methods import (PAPER_METHOD, MethodSetup, build_library,
                                                  pair_methods, paper_library_config,
                                                  warp_method)
-from shapegen_jax.correspondence.metrics import REFERENCE_SIZE, balanced_accuracy, point_errors
+from shapegen_jax.correspondence.metrics import (REFERENCE_SIZE, balanced_accuracy, point_errors,
+                                                 shared_surface_accuracy)
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.shapes.anatomy import MUG_KEYPOINTS, mug_keypoints
 from shapegen_jax.shapes.sources import ShapeRecord, from_path, list_mesh_dir
@@ -58,6 +64,10 @@ class RealConfig:
     kettle_up_axis: str = "y"  # up axis of the kettle files.
     kettle_front_axis: str = "auto"  # the kettle files' spout axis ("auto": found from geometry).
     kettle_num_points: int = 5000  # labelled surface points per kettle for part transfer.
+    # Parts within this distance (metres) of a point's nearest surface all count as its
+    # part in the shared-surface accuracy: kettle_4's lid lies within 0.5 mm of its body's
+    # top on 86% of its area, so the nearest face there is the body's, not the lid's.
+    kettle_shared_surface: float = 0.0005
 
 
 def load_real_mugs(config: RealConfig) -> list[ShapeRecord]:
@@ -144,8 +154,9 @@ def kettle_part_transfer(config: RealConfig, setup: MethodSetup, progress: bool 
                          cache: Path | None = None) -> dict:
     """Part-label transfer between the two real kettles, both ways (module docstring).
 
-    Returns {"methods": {name: {"balanced_acc", "directions": {"a->b": {balanced_acc,
-    per_part, seconds}}}}, "library": info}.
+    Returns {"methods": {name: {"balanced_acc", "balanced_acc_shared", "directions":
+    {"a->b": {balanced_acc, per_part, balanced_acc_shared, per_part_shared, accuracy,
+    seconds}}}}, "library": info}.
     """
     mesh_dir = Path(config.kettle_mesh_dir)
     if len(config.kettle_names) != 2:
@@ -204,9 +215,14 @@ def kettle_part_transfer(config: RealConfig, setup: MethodSetup, progress: bool 
             seconds = time.perf_counter() - began
             labels = shape_b.part_labels(predicted)
             acc, per_part = balanced_accuracy(labels, truth, labels=range(len(part_names)))
+            shared, per_part_shared = shared_surface_accuracy(
+                truth, shape_b.near_parts(predicted, config.kettle_shared_surface),
+                labels=range(len(part_names)))
             key = f"{shape_a.name}->{shape_b.name}"
             out[name]["directions"][key] = {
                 "balanced_acc": acc, "per_part": {part_names[k]: v for k, v in per_part.items()},
+                "balanced_acc_shared": shared,
+                "per_part_shared": {part_names[k]: v for k, v in per_part_shared.items()},
                 "accuracy": float(np.mean(labels == truth)), "seconds": seconds}
             if a == 0:
                 transfer_figure[name] = (predicted, labels)
@@ -217,7 +233,8 @@ def kettle_part_transfer(config: RealConfig, setup: MethodSetup, progress: bool 
     plug_of = {"shapegen": "", "shapegen_norefine": "", PAPER_METHOD: "paper"}
     for name in names:
         directions = out[name]["directions"].values()
-        out[name]["balanced_acc"] = float(np.mean([d["balanced_acc"] for d in directions]))
+        for metric in ("balanced_acc", "balanced_acc_shared"):
+            out[name][metric] = float(np.mean([d[metric] for d in directions]))
         # The shapegen variants need the plug warps.
         out[name]["seconds"] = (float(sum(d["seconds"] for d in directions))
                                 + plug_seconds.get(plug_of.get(name), 0.0))
@@ -231,7 +248,8 @@ def evaluate_real(config: RealConfig, setup: MethodSetup, progress: bool = True,
     """Both real sections; a section whose meshes are not configured is skipped.
 
     Returns {"methods": {name: {mug_kp_err_mm_10cm_mean, mug_per_keypoint,
-    kettle_balanced_acc, kettle_directions}}, "mug": ..., "kettle": ...} (JSON-able, the
+    kettle_balanced_acc, kettle_balanced_acc_shared, kettle_directions}}, "mug": ...,
+    "kettle": ...} (JSON-able, the
     figure data under the private keys "_mug_figure" and "_kettle")."""
     mug = real_mug_keypoints(config, setup, progress, cache) if config.mug_dirs else None
     kettle = None
@@ -251,6 +269,7 @@ def evaluate_real(config: RealConfig, setup: MethodSetup, progress: bool = True,
         if kettle:
             k = kettle["methods"][name]
             entry.update(kettle_balanced_acc=k["balanced_acc"],
+                         kettle_balanced_acc_shared=k["balanced_acc_shared"],
                          kettle_directions=k["directions"])
         methods[name] = entry
     out = {"methods": methods, "_kettle": kettle}

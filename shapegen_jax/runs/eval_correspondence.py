@@ -228,13 +228,14 @@ def format_table(metrics: dict) -> str:
                       if "mug_per_keypoint" in m), [])
     if real:
         header = (f"{'real meshes':<18} {'mug mm':>7} " + " ".join(f"{k[:9]:>9}" for k in keypoints)
-                  + f" {'kettle %':>9}")
+                  + f" {'kettle %':>9} {'shared %':>9}")
         lines += ["", header, "-" * len(header)]
         for name, m in real.items():
             per = m.get("mug_per_keypoint", {})
             lines.append(f"{name:<18} {fmt(m.get('mug_kp_err_mm_10cm_mean'))} "
                          + " ".join(fmt(per.get(k), width=9) for k in keypoints)
-                         + f" {fmt(m.get('kettle_balanced_acc'), 100.0, width=9, digits=1)}")
+                         + f" {fmt(m.get('kettle_balanced_acc'), 100.0, width=9, digits=1)}"
+                         + f" {fmt(m.get('kettle_balanced_acc_shared'), 100.0, width=9, digits=1)}")
     return "\n".join(lines)
 
 
