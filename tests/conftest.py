@@ -1,20 +1,10 @@
-"""Test-session setup: XLA's quick-to-compile optimisation level, and JAX's persistent
-compilation cache (utils/xla_cache.py), shared by the in-process tests and every
-experiment script they start, so a jitted function compiles once per machine, not once
-per test process."""
+"""Test-session setup: JAX's persistent compilation cache (utils/xla_cache.py), shared
+by the in-process tests and every experiment script they start, so a jitted function
+compiles once per machine, not once per test process."""
 
 import os
 
-# Before JAX starts its backend, here and in every subprocess (they inherit it). A test's
-# tiny configs compile far more than they compute: XLA:CPU at backend optimisation level
-# 0 compiles about twice as fast (measured: a policy fit's chunk 9.7 -> 5.3 s;
-# table_realism.py --quick with nothing cached, 182 -> 146 core-seconds). The programs
-# compute the same things; their float rounding may differ from an optimised build,
-# and no test asks for an optimised build's exact values.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
-
-from shapegen_jax.utils.xla_cache import cache_dir, enable_compilation_cache  # noqa: E402
+from shapegen_jax.utils.xla_cache import cache_dir, enable_compilation_cache
 
 # Subprocesses (the experiment scripts) inherit it through the environment.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache_dir()))
@@ -43,8 +33,8 @@ def run_on_four_devices(tmp_path):
     argv[2] the .npz it writes) in a subprocess whose CPU poses as 4 devices, and returns
     the loaded .npz: how a sharded fit is compared with this one-device process."""
     def run(script: str, timeout: int = 300):
-        env = dict(os.environ, JAX_PLATFORMS="cpu",
-                   XLA_FLAGS=f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=4")
+        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+                   JAX_PLATFORMS="cpu")
         out = tmp_path / "sharded.npz"
         done = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent),
                                str(out)], env=env, capture_output=True, text=True,
