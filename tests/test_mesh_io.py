@@ -313,3 +313,16 @@ def test_shared_kettle_parts():
         part_x = {n: centres[face_parts == i, 0].mean() for i, n in enumerate(names)}
         # Convention: spout toward +x, handle toward -x.
         assert part_x["spout"] > 0.05 and part_x["handle"] < -0.05, part_x
+
+
+def test_load_mesh_reuses_a_read_file_until_it_changes(tmp_path):
+    """load_mesh keeps what it read: a caller that moves its mesh leaves the next load as
+    the file is, and a rewritten file is read again."""
+    path = tmp_path / "box.obj"
+    trimesh.creation.box((1.0, 1.0, 1.0)).export(path)
+    first = mesh_io.load_mesh(path)
+    first.apply_translation((5.0, 0.0, 0.0))
+    again = mesh_io.load_mesh(path)
+    np.testing.assert_allclose(again.bounds, [[-0.5] * 3, [0.5] * 3])
+    trimesh.creation.box((2.0, 2.0, 2.0)).export(path)
+    np.testing.assert_allclose(mesh_io.load_mesh(path).bounds, [[-1.0] * 3, [1.0] * 3])

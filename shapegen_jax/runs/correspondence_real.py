@@ -19,7 +19,9 @@ as landed when its part is among the parts its image lies on, where an image lie
 every part whose surface is within `kettle_shared_surface` of its nearest surface: the
 part files of a real model overlap (kettle_4's body has a top that covers its lid to
 within 0.5 mm on 86% of the lid's area, so a point mapped exactly onto that lid has the
-body's face nearest and counts as wrong by the nearest face). ShapeGen uses a 2-shape library of the two
+body's face nearest and counts as wrong by the nearest face).
+
+ShapeGen uses a 2-shape library of the two
 kettles (template S_0 = kettle_names[0], S_1 the other); for a -> b the source kettle a
 is plugged like a scan (its own warp W_a0) and mapped with the composite warp W_ab. So
 1 -> 0 is refine(W_10(x), S_0) and 0 -> 1 is refine(W_01(refine(W_00'(x), S_0)), S_1),
@@ -249,8 +251,8 @@ def evaluate_real(config: RealConfig, setup: MethodSetup, progress: bool = True,
 
     Returns {"methods": {name: {mug_kp_err_mm_10cm_mean, mug_per_keypoint,
     kettle_balanced_acc, kettle_balanced_acc_shared, kettle_directions}}, "mug": ...,
-    "kettle": ...} (JSON-able, the
-    figure data under the private keys "_mug_figure" and "_kettle")."""
+    "kettle": ...} (JSON-able, the figure data under the private keys "_mug_figure" and
+    "_kettle")."""
     mug = real_mug_keypoints(config, setup, progress, cache) if config.mug_dirs else None
     kettle = None
     if config.kettle_mesh_dir:

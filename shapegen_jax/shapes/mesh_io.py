@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import logging
 import os
 from pathlib import Path
@@ -146,9 +147,11 @@ def _read_scene(path: Path) -> trimesh.Scene:
             return trimesh.load_scene(str(path), process=False, skip_materials=True)
 
 
-# The meshes load_mesh read last, by (resolved path, mtime, size, clean): a run reads a
+# The meshes load_mesh read last, by (resolved path, content hash, clean): a run reads a
 # demo's object meshes several times (its tasks, replays and generation each load the
-# demo), and parsing a 115k-vertex OBJ takes about a second. An edited file is read again.
+# demo), and parsing a 115k-vertex OBJ takes about a second (hashing it, 20 ms). An
+# edited file is read again. Only the file itself is hashed: an OBJ's material or
+# texture edited beside it is not seen until the process restarts.
 LOADED_MESHES_KEPT = 16
 _LOADED: dict[tuple, trimesh.Trimesh] = {}
 
@@ -168,8 +171,7 @@ def load_mesh(path: str | os.PathLike, clean: bool = True) -> trimesh.Trimesh:
     """
     path = Path(path)
     _check_file(path)
-    stat = path.stat()
-    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size, clean)
+    key = (str(path.resolve()), hashlib.sha1(path.read_bytes()).hexdigest(), clean)
     if key not in _LOADED:
         try:
             scene = _read_scene(path)
@@ -185,7 +187,6 @@ def load_mesh(path: str | os.PathLike, clean: bool = True) -> trimesh.Trimesh:
             del _LOADED[next(iter(_LOADED))]
     # A copy: callers move and rescale what they get.
     return _LOADED[key].copy()
-
 
 
 def _validated(mesh: trimesh.Trimesh, source: str | os.PathLike,
