@@ -91,6 +91,21 @@ def test_coverage_zero_on_covered_target_and_finite_gradient():
     np.testing.assert_allclose(partial, 1.0 / len(target), rtol=1e-5)
 
 
+def test_coverage_with_normals_skips_the_wall_behind():
+    # A target point on an outer wall (normal +x). The nearest source point is the inner
+    # wall 0.1 behind it (normal -x); the outward-facing one is 0.2 ahead.
+    target = jnp.asarray([[1.0, 0.0, 0.0]])
+    target_normals = jnp.asarray([[1.0, 0.0, 0.0]])
+    warped = jnp.asarray([[0.9, 0.0, 0.0], [1.2, 0.0, 0.0]])
+    normals = jnp.asarray([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(float(losses.coverage_loss(warped, target)), 0.1, rtol=1e-5)
+    np.testing.assert_allclose(float(losses.coverage_loss(warped, target, normals,
+                                                          target_normals)), 0.2, rtol=1e-5)
+    # No source point faces the target's way: the nearest of all, as without normals.
+    np.testing.assert_allclose(float(losses.coverage_loss(warped, target, -jnp.abs(normals),
+                                                          target_normals)), 0.1, rtol=1e-5)
+
+
 def test_regularisation_schedules():
     weights = [losses.regularisation_weights(s, 1000, 0.01, 0.005, 0.05)
                for s in (0, 25, 45, 50, 999)]
@@ -175,6 +190,12 @@ def test_vmapped_fit_with_coverage_equals_looped_fits():
         np.testing.assert_allclose(both.losses[k], alone.losses[0], rtol=2e-4, atol=1e-6)
     with pytest.raises(ConfigError, match="source_surface"):
         fit_warps(points, sdf, targets, TINY_SDF, keys, config, progress=False)
+    # Pairing by normals needs the normals beside the points.
+    with pytest.raises(ConfigError, match=r"source_surface must be \[\.\.\., N, 6\]"):
+        fit_warps(points, sdf, targets, TINY_SDF, keys,
+                  dataclasses.replace(config, coverage_normals=True), source_counts=counts,
+                  source_surface=source_surface, target_surface=target_surface,
+                  progress=False)
 
 
 def test_fit_resumes_after_interruption(tmp_path, monkeypatch):

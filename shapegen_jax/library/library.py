@@ -606,9 +606,13 @@ def _extents(record: ShapeRecord) -> np.ndarray:
 
 
 def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
-    """Points [Ns, 3] on a shape's unit-cube surface, for L_cov."""
-    return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
-                          orient=False)[0]
+    """Points [Ns, 3] on a shape's unit-cube surface, for L_cov; [Ns, 6] with their
+    outward normals (oriented by the ground-truth SDF) when L_cov pairs by normals."""
+    if not config.warp.coverage_normals:
+        return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
+                              orient=False)[0]
+    return np.concatenate(sample_surface(record.mesh_unit, config.warp_surface_points,
+                                         seed=0, orient=True), axis=1)
 
 
 def _surface_pair(source: ShapeRecord, targets: Sequence[ShapeRecord],

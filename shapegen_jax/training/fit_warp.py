@@ -73,6 +73,9 @@ class WarpFitConfig:
     ramp_fraction: float = 0.05  # share of the run over which a_pw falls and a_pp rises.
     coverage_weight: float = 1.0  # weight of L_cov (not in the paper; 0 = the paper's loss).
     coverage_points: int = 1024  # surface points per side per step for L_cov.
+    # L_cov pairs only points whose normals face one way (measured on the real mugs:
+    # better on two-sheet walls, broken on a single sheet; README, off by default).
+    coverage_normals: bool = False
     prealign: bool = True  # start from the per-axis bbox scaling source -> target (not in the paper).
     steps_per_call: int = 50  # steps fused in one jitted lax.scan between progress updates.
     checkpoint_every: int = 500  # steps between orbax checkpoints (0 disables them).
@@ -171,8 +174,11 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
                                                    config.ramp_fraction)
         total = l_sdf + a_pw * l_pw + a_pp * l_pp
         if config.coverage_weight > 0:
-            l_cov = losses.coverage_loss(warp_apply(warp_params, batch["source_surface"])[0],
-                                         batch["target_surface"])
+            source, target = batch["source_surface"], batch["target_surface"]
+            normals = ((source[:, 3:], target[:, 3:]) if config.coverage_normals
+                       else (None, None))
+            l_cov = losses.coverage_loss(warp_apply(warp_params, source[:, :3])[0],
+                                         target[:, :3], *normals)
             total = total + config.coverage_weight * l_cov
         else:
             l_cov = jnp.zeros(())
@@ -187,7 +193,8 @@ def _objective(config: WarpFitConfig, sdf_model: SDFModelConfig) -> loop.Objecti
 
     data: {"target_params": one target SDF's params, "prealign": [3], "points": [N, 3],
     "source_sdf": [N],
-    "count": [], "source_surface": [Ns, 3], "target_surface": [Nt, 3]}; a batch is
+    "count": [], "source_surface": [Ns, 3], "target_surface": [Nt, 3]} ([.., 6] with
+    outward normals under coverage_normals); a batch is
     `batch_size` of the first `count` source rows and `coverage_points` of each surface.
     """
     def sample(data, data_key, step):
@@ -280,8 +287,15 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
                               "target_surface points")
         source_surface = np.asarray(source_surface, np.float32)
         target_surface = np.asarray(target_surface, np.float32)
-        chex.assert_shape(source_surface, ((num_warps,) if not shared else ()) + (None, 3))
-        chex.assert_shape(target_surface, (num_warps, None, 3))
+        width = 6 if config.coverage_normals else 3
+        for name, surface in (("source_surface", source_surface),
+                              ("target_surface", target_surface)):
+            if surface.shape[-1] != width:
+                raise ConfigError(f"fit_warps: {name} must be [..., N, {width}] (points"
+                                  + (" and outward normals" if width == 6 else "")
+                                  + f"), got shape {surface.shape}")
+        chex.assert_shape(source_surface, ((num_warps,) if not shared else ()) + (None, width))
+        chex.assert_shape(target_surface, (num_warps, None, width))
     else:  # one dummy point each: the loss does not read them
         source_surface = np.zeros(((num_warps,) if not shared else ()) + (1, 3), np.float32)
         target_surface = np.zeros((num_warps, 1, 3), np.float32)

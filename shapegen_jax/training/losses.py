@@ -128,7 +128,9 @@ def point_pair_loss(points: jax.Array, displacement: jax.Array, num_anchors: int
     return jnp.mean(jnp.maximum(stretch / distance - epsilon, 0.0))
 
 
-def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array) -> jax.Array:
+def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array,
+                  source_normals: jax.Array | None = None,
+                  target_normals: jax.Array | None = None) -> jax.Array:
     """L_cov: mean over target surface points of the distance to the nearest warped source
     surface point, a one-sided Chamfer term (not in the paper; see `fit_warp.py`).
 
@@ -139,6 +141,10 @@ def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array) -
     warped point reaches.
     warped_source_surface: [Bs, 3] W(x) of source surface points.
     target_surface: [Bt, 3] target surface points. Returns [].
+    source_normals [Bs, 3], target_normals [Bt, 3] (outward unit normals, optional): a
+    target point is paired only with source points whose normal (before the warp) faces
+    its way, so an outer wall is not covered by the inner wall behind it; a target point
+    with no such partner in the batch falls back to the nearest of all.
     """
     chex.assert_rank([warped_source_surface, target_surface], 2)
     # Only the choice of neighbour needs all pairs, and it has no gradient: |a|^2 + |b|^2
@@ -146,6 +152,10 @@ def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array) -
     warped = jax.lax.stop_gradient(warped_source_surface)
     sq = (jnp.sum(target_surface ** 2, axis=1)[:, None] + jnp.sum(warped ** 2, axis=1)[None]
           - 2.0 * target_surface @ warped.T)
+    if source_normals is not None and target_normals is not None:
+        facing = (target_normals @ source_normals.T) > 0.0  # [Bt, Bs]
+        gated = jnp.where(facing, sq, jnp.inf)
+        sq = jnp.where(jnp.any(facing, axis=1, keepdims=True), gated, sq)
     nearest = jnp.argmin(sq, axis=1)  # [Bt]; the gradient flows through the gather
     return jnp.mean(safe_norm(target_surface - warped_source_surface[nearest]))
 
