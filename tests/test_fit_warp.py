@@ -101,6 +101,10 @@ def test_coverage_with_normals_skips_the_wall_behind():
     np.testing.assert_allclose(float(losses.coverage_loss(warped, target)), 0.1, rtol=1e-5)
     np.testing.assert_allclose(float(losses.coverage_loss(warped, target, normals,
                                                           target_normals)), 0.2, rtol=1e-5)
+    # A single sheet's zero normal faces both ways: it pairs like any.
+    sheet = jnp.asarray([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(float(losses.coverage_loss(warped, target, sheet,
+                                                          target_normals)), 0.1, rtol=1e-5)
     # No source point faces the target's way: the nearest of all, as without normals.
     np.testing.assert_allclose(float(losses.coverage_loss(warped, target, -jnp.abs(normals),
                                                           target_normals)), 0.1, rtol=1e-5)

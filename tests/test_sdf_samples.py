@@ -361,6 +361,22 @@ def test_sample_surface_points_on_surface_with_outward_normals():
         assert np.all(box_sdf(points + 0.01 * normals) > 0)
 
 
+def test_sheet_wall_zeroes_the_normals_of_a_single_sheet_only():
+    # An open single-sheet cup (radius 0.3): an inward ray crosses the cavity, 0.6 wide.
+    # A closed box (0.6 x 0.4 x 0.8): an inward ray meets the opposite face within 0.8.
+    cylinder = trimesh.creation.cylinder(radius=0.3, height=0.8, sections=48)
+    cup = trimesh.Trimesh(cylinder.vertices,
+                          cylinder.faces[cylinder.face_normals[:, 2] < 0.5], process=False)
+    cup.apply_translation([0.5, 0.5, 0.5])
+    _, sheet = sample_surface(cup, 500, seed=0, sheet_wall=0.15)
+    side = np.abs(sheet[:, 2]) < 0.5  # the wall, not the bottom
+    assert np.all(sheet[side] == 0.0)
+    _, closed = sample_surface(box_mesh(), 500, seed=0, sheet_wall=0.85)
+    np.testing.assert_allclose(np.linalg.norm(closed, axis=1), 1.0, atol=1e-5)
+    _, thin = sample_surface(box_mesh(), 500, seed=0, sheet_wall=0.3)
+    assert np.all(np.linalg.norm(thin, axis=1)[np.abs(closed[:, 2]) > 0.5] == 0.0)
+
+
 def test_samples_save_load(tmp_path):
     samples = surface_samples(box_mesh(), 500, seed=0)
     path = samples.save(tmp_path / "s.npz", metadata={"res": 3})

@@ -69,6 +69,10 @@ class LibraryConfig:
     warp: WarpFitConfig = WarpFitConfig()
     warp_band: float = 0.2  # warp inputs: source samples with |sdf| <= band (paper: 0.2).
     warp_surface_points: int = 50_000  # surface points per shape drawn from for L_cov.
+    # With warp.coverage_normals: a surface point whose inward ray meets nothing within
+    # this (unit cube) is a single sheet, and its normal is not trusted (the shared
+    # mugs' walls are 0.03-0.07 thick, their cavities 0.4 and more across).
+    warp_sheet_wall: float = 0.15
     refine: RefineConfig = RefineConfig()
 
 
@@ -607,12 +611,14 @@ def _extents(record: ShapeRecord) -> np.ndarray:
 
 def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
     """Points [Ns, 3] on a shape's unit-cube surface, for L_cov; [Ns, 6] with their
-    outward normals (oriented by the ground-truth SDF) when L_cov pairs by normals."""
+    outward normals (oriented by the ground-truth SDF; zero on a single sheet) when L_cov
+    pairs by normals."""
     if not config.warp.coverage_normals:
         return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
                               orient=False)[0]
     return np.concatenate(sample_surface(record.mesh_unit, config.warp_surface_points,
-                                         seed=0, orient=True), axis=1)
+                                         seed=0, orient=True,
+                                         sheet_wall=config.warp_sheet_wall), axis=1)
 
 
 def _surface_pair(source: ShapeRecord, targets: Sequence[ShapeRecord],

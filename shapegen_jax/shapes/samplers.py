@@ -166,13 +166,19 @@ def _area_weighted_faces(mesh: trimesh.Trimesh, n: int,
 
 
 def sample_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0, orient: bool = True,
-                   field: MeshSDF | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   field: MeshSDF | None = None,
+                   sheet_wall: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted points on the surface with their face normals (for chamfer
     distances and warp training).
 
     With `orient`, each normal is flipped to point where the SDF grows (outward):
     face winding of real meshes is not reliable (double-sided models, flipped faces).
     Near a single sheet both sides are outside and the orientation stays arbitrary.
+    With `sheet_wall` > 0 (and `orient`) the normal of such a point is zero instead: a
+    point whose inward ray meets no other surface within `sheet_wall` (mesh units) is
+    taken for a single sheet. The SDF cannot tell it: it makes an open sheet a thin slab
+    on one side (measured on an open cylinder: negative just off one side of the sheet,
+    positive off the other), so every normal of a sheet-modelled mug points one way.
 
     Returns points [n, 3] float32, normals [n, 3] float32 (unit).
     """
@@ -192,6 +198,9 @@ def sample_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0, orient: bool = 
         ahead = field(points + step * normals)
         behind = field(points - step * normals)
         normals[ahead < behind] *= -1.0
+        if sheet_wall > 0:
+            wall = field.hit_distance(points - step * normals, -normals)
+            normals[wall > sheet_wall] = 0.0
     return points.astype(np.float32), normals.astype(np.float32)
 
 

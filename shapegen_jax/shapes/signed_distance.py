@@ -264,6 +264,17 @@ class MeshSDF:
             out[start:start + CHUNK_SIZE] = self._scene.compute_distance(chunk).numpy()
         return out
 
+    def hit_distance(self, points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Distance along each ray to the first triangle it meets (inf: none).
+        points, directions [N, 3] (unit) -> [N] float32."""
+        points = _as_points(points)
+        rays = np.concatenate([points, np.asarray(directions, np.float32)], axis=1)
+        out = np.empty(len(points), dtype=np.float32)
+        for start in range(0, len(points), CHUNK_SIZE):
+            chunk = o3d.core.Tensor(np.ascontiguousarray(rays[start:start + CHUNK_SIZE]))
+            out[start:start + CHUNK_SIZE] = self._scene.cast_rays(chunk)["t_hit"].numpy()
+        return out
+
     def _crossings(self, points: np.ndarray, direction: np.ndarray) -> np.ndarray:
         return self._scene.count_intersections(_rays(points, direction)).numpy()
 

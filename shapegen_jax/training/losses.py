@@ -143,8 +143,9 @@ def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array,
     target_surface: [Bt, 3] target surface points. Returns [].
     source_normals [Bs, 3], target_normals [Bt, 3] (outward unit normals, optional): a
     target point is paired only with source points whose normal (before the warp) faces
-    its way, so an outer wall is not covered by the inner wall behind it; a target point
-    with no such partner in the batch falls back to the nearest of all.
+    its way, so an outer wall is not covered by the inner wall behind it; a zero normal
+    (a single sheet, which faces both ways) pairs with any. A target point with no such
+    partner in the batch falls back to the nearest of all.
     """
     chex.assert_rank([warped_source_surface, target_surface], 2)
     # Only the choice of neighbour needs all pairs, and it has no gradient: |a|^2 + |b|^2
@@ -153,7 +154,9 @@ def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array,
     sq = (jnp.sum(target_surface ** 2, axis=1)[:, None] + jnp.sum(warped ** 2, axis=1)[None]
           - 2.0 * target_surface @ warped.T)
     if source_normals is not None and target_normals is not None:
-        facing = (target_normals @ source_normals.T) > 0.0  # [Bt, Bs]
+        two_sided = ((jnp.sum(target_normals ** 2, axis=1) == 0.0)[:, None]
+                     | (jnp.sum(source_normals ** 2, axis=1) == 0.0)[None])
+        facing = ((target_normals @ source_normals.T) > 0.0) | two_sided  # [Bt, Bs]
         gated = jnp.where(facing, sq, jnp.inf)
         sq = jnp.where(jnp.any(facing, axis=1, keepdims=True), gated, sq)
     nearest = jnp.argmin(sq, axis=1)  # [Bt]; the gradient flows through the gather
