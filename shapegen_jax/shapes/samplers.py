@@ -180,7 +180,8 @@ def sample_surface(mesh: trimesh.Trimesh, n: int, seed: int = 0, orient: bool = 
     on one side (measured on an open cylinder: negative just off one side of the sheet,
     positive off the other), so every normal of a sheet-modelled mug points one way.
 
-    Returns points [n, 3] float32, normals [n, 3] float32 (unit).
+    Returns points [n, 3] float32, normals [n, 3] float32 (unit, or zero where
+    `sheet_wall` marks a single sheet).
     """
     if n < 1:
         raise ConfigError(f"number of surface samples must be positive, got {n}")
