@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 import trimesh
 
 from shapegen_jax.errors import ConfigError
+from shapegen_jax.geometry.raycast import raycasting_scene
 from shapegen_jax.library.composite import RefineConfig, make_refiner
 from shapegen_jax.models.sdf import SDFModelConfig
 from shapegen_jax.shapes.samplers import sample_surface
@@ -97,10 +98,7 @@ class PreparedShape:
         """Closest points of the mesh (metres) to points [N, 3] (metres), and the index
         of the face each lies on [N] (into record.mesh.faces)."""
         if self._scene is None:
-            mesh = self.record.mesh
-            self._scene = o3d.t.geometry.RaycastingScene()
-            self._scene.add_triangles(np.asarray(mesh.vertices, np.float32),
-                                      np.asarray(mesh.faces, np.uint32))
+            self._scene = raycasting_scene(self.record.mesh.vertices, self.record.mesh.faces)
         query = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
         result = self._scene.compute_closest_points(query)
         return (result["points"].numpy().astype(np.float64),
@@ -122,14 +120,10 @@ class PreparedShape:
             raise ConfigError(f"{self.name}: shape has no part labels")
         if self._part_scenes is None:
             mesh, parts = self.record.mesh, np.asarray(self.record.face_parts)
-            self._part_scenes = []
-            for k in range(len(self.record.part_names)):
-                scene = o3d.t.geometry.RaycastingScene()
-                faces = np.asarray(mesh.faces)[parts == k]
-                if len(faces):
-                    scene.add_triangles(np.asarray(mesh.vertices, np.float32),
-                                        faces.astype(np.uint32))
-                self._part_scenes.append(scene if len(faces) else None)
+            faces = [np.asarray(mesh.faces)[parts == k]
+                     for k in range(len(self.record.part_names))]
+            self._part_scenes = [raycasting_scene(mesh.vertices, f) if len(f) else None
+                                 for f in faces]
         query = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
         distances = np.stack([np.full(len(query), np.inf) if scene is None else
                               scene.compute_distance(query).numpy()
