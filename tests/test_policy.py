@@ -174,12 +174,13 @@ def test_point_features_tell_distance_where_dp3s_first_layer_cannot():
     np.testing.assert_allclose(near[0, 3 + 5], np.sin(2 * np.pi * 0.3 * 32), atol=1e-4)
 
 
-def tiny_data(seed, frames=30, num_points=16):
+def tiny_data(seed, frames=30, num_points=16, samplings=1):
     rng = np.random.default_rng(seed)
     ends = np.array([frames // 2, frames])
     windows = window_indices(ends, TINY_FIT.horizon, TINY_FIT.pad_before, TINY_FIT.pad_after)
     action = rng.uniform(-1, 1, (frames, 10)).astype(np.float32)
-    return PolicyData(points=rng.normal(size=(frames, num_points, 3)).astype(np.float32),
+    points = rng.normal(size=(samplings, frames, num_points, 3)).astype(np.float32)
+    return PolicyData(points=points,
                       state=rng.uniform(-1, 1, (frames, 10)).astype(np.float32),
                       windows=windows, chunks=action[windows])
 
@@ -217,6 +218,46 @@ def test_padded_rows_sample_only_their_own_windows():
     assert matches.all()
 
 
+def test_training_draws_every_sampling_of_a_frame():
+    """With K samplings per frame, each observed frame of a batch is one of that frame's
+    K clouds (never another frame's), and over a few batches every one is drawn."""
+    data = tiny_data(0, samplings=3)
+    stacked = stack_population([data])
+    row = {name: value[0] for name, value in stacked.items()}
+    sample = jax.jit(policy_objective(TINY_FIT, 16, 10).sample)
+    used = set()
+    for step in range(10):
+        batch = sample(row, jax.random.PRNGKey(0), step)
+        drawn = np.asarray(batch["points"])                            # [B, To, N, 3]
+        # Which (sampling, frame) each observed cloud is, from its first point.
+        match = np.all(drawn[:, :, None, None, 0] == data.points[None, None, :, :, 0], -1)
+        assert np.all(match.sum((2, 3)) == 1)
+        k, t = np.nonzero(match.reshape(-1, *match.shape[2:]))[1:]
+        state = np.asarray(batch["state"]).reshape(-1, 10)
+        np.testing.assert_array_equal(state, data.state[t])            # the frame's own state
+        used.update(k.tolist())
+    assert used == {0, 1, 2}
+
+
+def test_samplings_are_the_frames_own_clouds(tmp_path):
+    """ObservationConfig.samplings: the first sampling is the one a single-sampling load
+    makes; the others are other FPS cuts of the same stored cloud (every point one of
+    that frame's stored points above the crop, and not all the same points)."""
+    path = write_zarr(tmp_path / "a.zarr", [12, 9])
+    stored = read_zarr(path)[0][:]
+    one = load_episodes([path], ObservationConfig(num_points=16))
+    three = load_episodes([path], ObservationConfig(num_points=16, samplings=3))
+    np.testing.assert_array_equal(three.points, one.points)
+    assert three.samplings.shape == (3, 21, 16, 3) and one.samplings.shape == (1, 21, 16, 3)
+    for k in (1, 2):
+        cut = three.samplings[k]
+        member = np.all(cut[:, :, None] == stored[:, None], -1).any(-1)   # [T, N]
+        assert member.all() and np.all(cut[..., 2] > 0.005)
+        assert not np.array_equal(cut, three.points)
+    with pytest.raises(ConfigError, match="samplings: must be >= 1"):
+        ObservationConfig(samplings=0)
+
+
 def test_resumed_policy_fit_equals_uninterrupted(tmp_path):
     data = [tiny_data(0)]
     config = dataclasses.replace(TINY_FIT, checkpoint_every=3)
@@ -244,7 +285,7 @@ def test_inference_shapes_and_units():
                     state_normalizer=LinearNormalizer.fit(actions),
                     action_normalizer=LinearNormalizer.fit(actions), obs_horizon=2,
                     horizon=4, n_action_steps=2, num_points=16)
-    chunk = predict_chunks(policy, data[0].points[None, :2].repeat(3, 0),
+    chunk = predict_chunks(policy, data[0].points[0][None, :2].repeat(3, 0),
                            actions[None, :2].repeat(3, 0), jax.random.PRNGKey(0))
     assert chunk.shape == (3, 4, 10) and np.all(np.isfinite(chunk))
 

@@ -20,6 +20,14 @@ Observation processing (the same for training data and closed-loop rollouts):
      it is relative to the fingers, whatever the layout.
 Step 2 is done once per stored frame at load time and cached by content.
 
+Sampling augmentation (`samplings` K > 1): each stored frame is cut to N_pol points K
+times, with K different FPS seeds, and training draws one of them per observed frame.
+A policy trained on one sampling per frame learns the frames by their sampling pattern:
+measured on one hang_mug demo, 2400 steps, the open-loop error of the executed rows is
+1.2 mm with the sampling it trained on and 7.9 mm (90th percentile 20 mm) when the same
+stored clouds are cut with another FPS seed, as every rendered frame of a rollout is;
+with 8 samplings it is 2.2 and 2.5 mm (README, "Policies").
+
 Sampler (DP3's SequenceSampler): an episode of L frames yields windows starting at
 -pad_before .. L - horizon + pad_after (inclusive); a window's slots before the episode
 repeat its first frame and slots after it its last. With To = 2 and n_action_steps = 8
@@ -68,8 +76,11 @@ class ObservationConfig:
     crop_margin: float = 0.005  # m above the table top below which points are dropped (0: no crop).
     method: str = "fps"  # downsampling to N_pol: fps | voxel_fps | random (generation/sampling.py).
     points_frame: str = "base"  # base | gripper: each cloud minus that frame's EE position (state columns 0-2).
+    samplings: int = 1  # K: N_pol samplings of each stored frame (different FPS seeds), one drawn per observed frame in training.
 
     def __post_init__(self):
+        if self.samplings < 1:
+            raise ConfigError(f"samplings: must be >= 1, got {self.samplings}")
         if self.points_frame not in POINTS_FRAMES:
             raise ConfigError(f"points_frame: unknown '{self.points_frame}'; known: "
                                + ", ".join(POINTS_FRAMES))
@@ -80,7 +91,10 @@ class Episodes:
     """Frames of one or more zarrs, concatenated.
 
     Attributes:
-      points: [T, N_pol, 3] float32, base frame.
+      points: [T, N_pol, 3] float32, base frame (or the points_frame): the first
+        sampling of each frame.
+      resampled: [K - 1, T, N_pol, 3] float32, its other samplings (ObservationConfig
+        .samplings; training draws from all K).
       state: [T, S] float32.
       action: [T, A] float32.
       episode_ends: [E] int64 cumulative frame counts.
@@ -92,6 +106,16 @@ class Episodes:
     action: np.ndarray
     episode_ends: np.ndarray
     sources: list[str]
+    resampled: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.resampled is None:
+            self.resampled = np.zeros((0,) + self.points.shape, np.float32)
+
+    @property
+    def samplings(self) -> np.ndarray:
+        """Every sampling of every frame: [K, T, N_pol, 3] float32."""
+        return np.concatenate([self.points[None], self.resampled])
 
     @property
     def num_frames(self) -> int:
@@ -161,11 +185,22 @@ def in_points_frame(points: np.ndarray, ee_positions: np.ndarray,
     return points.astype(np.float32)
 
 
+# Seeds of sampling k: frame t of the zarr uses SAMPLING_SEED_STRIDE * k + t, so the
+# first sampling is the one every earlier version made.
+SAMPLING_SEED_STRIDE = 1_000_003
+
+
 def _processed_points(path: Path, points: zarr.Array, state: np.ndarray,
                       config: ObservationConfig, cache_dir: Path | None) -> np.ndarray:
+    """[K, T, N_pol, 3] float32: the zarr's clouds after steps 1-2, K samplings."""
     def compute() -> np.ndarray:
-        return np.concatenate([policy_points(points[i:i + 256], config, seed=i)
-                               for i in range(0, points.shape[0], 256)])
+        out = np.empty((config.samplings, points.shape[0], config.num_points, 3), np.float32)
+        for i in range(0, points.shape[0], 256):
+            stored = points[i:i + 256]
+            for k in range(config.samplings):
+                out[k, i:i + len(stored)] = policy_points(
+                    stored, config, seed=SAMPLING_SEED_STRIDE * k + i)
+        return out
 
     if cache_dir is None:
         return compute()
@@ -192,10 +227,11 @@ def load_episodes(paths: Sequence[str | Path], config: ObservationConfig,
             raise DatasetError(f"{path}: state/action widths {state.shape[1]}/{action.shape[1]} "
                                f"differ from {widths[2]}'s {widths[0]}/{widths[1]}")
         processed = _processed_points(Path(path), points, state, config, cache_dir)
-        parts.append((in_points_frame(processed, state[:, :3], config), state, action, ends,
-                      str(path)))
+        parts.append((np.stack([in_points_frame(p, state[:, :3], config) for p in processed]),
+                      state, action, ends, str(path)))
     offsets = np.cumsum([0] + [len(p[1]) for p in parts])[:-1]
-    return Episodes(points=np.concatenate([p[0] for p in parts]),
+    samplings = np.concatenate([p[0] for p in parts], axis=1)
+    return Episodes(points=samplings[0], resampled=samplings[1:],
                     state=np.concatenate([p[1] for p in parts]),
                     action=np.concatenate([p[2] for p in parts]),
                     episode_ends=np.concatenate([p[3] + o for p, o in zip(parts, offsets)]),

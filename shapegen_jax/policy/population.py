@@ -62,7 +62,7 @@ def prepared(member: Member, fit: PolicyFitConfig
     chunks = action_chunks(action, state, windows, fit.obs_horizon, fit.action_frame)
     state_norm = LinearNormalizer.fit(state)
     action_norm = LinearNormalizer.fit(chunks, event_dims=2 if fit.slot_limits else 1)
-    data = PolicyData(points=episodes.points[:frames], state=state_norm.normalize(state),
+    data = PolicyData(points=episodes.samplings[:, :frames], state=state_norm.normalize(state),
                       windows=windows, chunks=action_norm.normalize(chunks))
     return data, state_norm, action_norm
 

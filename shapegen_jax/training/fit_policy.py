@@ -156,7 +156,16 @@ def policy_objective(config: PolicyFitConfig, num_points: int, state_dim: int) -
         consistency_t = jax.random.randint(k_ct, (B - F,), 0, CONSISTENCY_TIMES) \
             / CONSISTENCY_TIMES
         dt = jnp.concatenate([jnp.zeros(F), jax.random.uniform(k_dt, (B - F,))])
-        return {"points": data["points"][obs], "state": data["state"][obs],
+        points = data["points"]                                          # [K, T, N, 3]
+        if points.shape[0] > 1:
+            # One of the K samplings per observed frame (policy/dataset.py); drawn only
+            # when there are several, so one sampling keeps the draws it always had.
+            which = jax.random.randint(jax.random.fold_in(key, 1), obs.shape, 0,
+                                       points.shape[0])
+            observed = points[which, obs]
+        else:
+            observed = points[0][obs]
+        return {"points": observed, "state": data["state"][obs],
                 "actions": data["chunks"][pick],
                 "noise": rng.normal(k_noise, (B, Tp, A)),
                 "t": jnp.concatenate([flow_t, consistency_t]).astype(jnp.float32),
@@ -191,7 +200,8 @@ class PolicyData:
     """One policy's training data, normalised.
 
     Attributes:
-      points: [T, N, 3] float32 observation clouds.
+      points: [K, T, N, 3] float32 observation clouds, K samplings of each frame
+        (policy/dataset.py; one is drawn per observed frame).
       state: [T, S] float32, normalised.
       windows: [W, Tp] int32 frame indices (dataset.window_indices).
       chunks: [W, Tp, A] float32 each window's action targets (dataset.action_chunks),
@@ -211,11 +221,12 @@ def stack_population(data: Sequence[PolicyData]) -> dict[str, np.ndarray]:
     frames = bucket_length(max(len(d.state) for d in data))
     windows = bucket_length(max(len(d.windows) for d in data))
 
-    def pad(array, length):
-        extra = length - len(array)
-        return np.concatenate([array, np.repeat(array[-1:], extra, 0)]) if extra else array
+    def pad(array, length, axis=0):
+        extra = length - array.shape[axis]
+        last = np.take(array, [-1], axis=axis)
+        return np.concatenate([array, np.repeat(last, extra, axis)], axis) if extra else array
 
-    return {"points": np.stack([pad(d.points, frames) for d in data]),
+    return {"points": np.stack([pad(d.points, frames, axis=1) for d in data]),
             "state": np.stack([pad(d.state, frames) for d in data]),
             "windows": np.stack([pad(d.windows, windows) for d in data]),
             "chunks": np.stack([pad(d.chunks, windows) for d in data]),
@@ -230,10 +241,12 @@ def fit_policies(data: Sequence[PolicyData], config: PolicyFitConfig, seeds: Seq
     TrainResult: params {"online", "ema"} stacked [P, ...], losses [P, steps]."""
     if len(data) != len(seeds):
         raise ConfigError(f"fit_policies: {len(data)} datasets but {len(seeds)} seeds")
-    shapes = {(d.points.shape[1], d.state.shape[1], d.chunks.shape[2]) for d in data}
+    shapes = {(d.points.shape[0], d.points.shape[2], d.state.shape[1], d.chunks.shape[2])
+              for d in data}
     if len(shapes) != 1:
-        raise ConfigError(f"fit_policies: the datasets differ in point count or widths: {shapes}")
-    num_points, state_dim, action_dim = shapes.pop()
+        raise ConfigError(f"fit_policies: the datasets differ in samplings, point count or "
+                          f"widths: {shapes}")
+    _, num_points, state_dim, action_dim = shapes.pop()
     if action_dim != config.model.action_dim:
         raise ConfigError(f"model.action_dim: {config.model.action_dim}, but the data's "
                           f"actions have {action_dim} columns")
