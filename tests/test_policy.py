@@ -486,3 +486,25 @@ def test_jittered_reset_stays_within_its_bounds():
         yaw = np.degrees(np.arctan2(moved[1, 0], moved[0, 0]))
         assert abs(yaw) <= 1.0 and np.allclose(moved[2, :3], [0, 0, 1])
         np.testing.assert_allclose(moved[:3, :3] @ moved[:3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_local_points_come_from_near_the_gripper():
+    """ObservationConfig.local_points: the last L points lie within local_radius of the
+    frame's EE position (the L nearest when none does), the others cover the cloud; the
+    EE position is required."""
+    rng = np.random.default_rng(0)
+    clouds = rng.uniform([-0.3, -0.3, 0.0], [0.3, 0.3, 0.3], (2, 2000, 3)).astype(np.float32)
+    ee = np.array([[0.1, 0.0, 0.15], [0.0, 0.0, 5.0]], np.float32)   # the second far above it all
+    config = ObservationConfig(num_points=32, local_points=12, local_radius=0.05)
+    points = policy_points(clouds, config, ee_positions=ee)
+    assert points.shape == (2, 32, 3)
+    near = np.linalg.norm(points[0, 20:] - ee[0], axis=1)
+    assert np.all(near < 0.05)
+    assert np.linalg.norm(points[0, :20] - ee[0], axis=1).max() > 0.2
+    distance = np.linalg.norm(clouds[1] - ee[1], axis=1)
+    nearest = clouds[1][np.argsort(distance)[:12]]
+    assert np.all(np.all(points[1, 20:, None] == nearest[None], -1).any(1))
+    with pytest.raises(ConfigError, match="local_points: the observation needs"):
+        policy_points(clouds, config)
+    with pytest.raises(ConfigError, match=r"local_points: 40 is not in \[0, num_points"):
+        ObservationConfig(num_points=32, local_points=40)

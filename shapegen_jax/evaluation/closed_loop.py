@@ -103,7 +103,8 @@ class PolicyController:
         cfg = self.generation
         stored = sampling.downsample(cloud, cfg.num_points, cfg.sampling, cfg.oversample,
                                      seed=self.frames)
-        points = in_points_frame(policy_points(stored[None], self.observation, seed=self.frames),
+        points = in_points_frame(policy_points(stored[None], self.observation, seed=self.frames,
+                                               ee_positions=ee_pose[None, :3, 3]),
                                  ee_pose[None, :3, 3], self.observation)[0]
         self.frames += 1
         state = pose_rows(ee_pose[None], np.array([width]))[0]

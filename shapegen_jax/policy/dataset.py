@@ -14,7 +14,12 @@ Observation processing (the same for training data and closed-loop rollouts):
      lie within 5 mm of the table, which would leave a policy of 128 points a handful on
      the mug, gripper and rack (DP3's and ManiFlow's users crop it too);
   2. farthest-point sampling to N_pol points (generation/sampling.py; fewer points are
-     padded by repeating).
+     padded by repeating). With `local_points` L > 0, L of them are FPS of the points
+     within `local_radius` of that frame's EE position (the L nearest when none is) and
+     the other N_pol - L FPS of the whole cloud: FPS spreads 128 points over the rack,
+     arm and mug, so only 7-16 lie within 5 cm of the EE as it reaches the rim
+     (measured on a generated hang_mug episode, frames 20-44, where the stored 1024 hold
+     46-88), and the grasp height is read from those.
   3. with points_frame "gripper", each cloud is translated by minus that frame's EE
      position (the state's first three columns), so the policy sees the object where
      it is relative to the fingers, whatever the layout.
@@ -77,8 +82,13 @@ class ObservationConfig:
     method: str = "fps"  # downsampling to N_pol: fps | voxel_fps | random (generation/sampling.py).
     points_frame: str = "base"  # base | gripper: each cloud minus that frame's EE position (state columns 0-2).
     samplings: int = 1  # K: N_pol samplings of each stored frame (different FPS seeds), one drawn per observed frame in training.
+    local_points: int = 0  # of the N_pol points, how many are FPS of the cloud near the EE (0: all FPS of the whole cloud).
+    local_radius: float = 0.08  # m around the EE position from which the local_points are drawn.
 
     def __post_init__(self):
+        if not 0 <= self.local_points <= self.num_points:
+            raise ConfigError(f"local_points: {self.local_points} is not in [0, num_points = "
+                              f"{self.num_points}]")
         if self.samplings < 1:
             raise ConfigError(f"samplings: must be >= 1, got {self.samplings}")
         if self.points_frame not in POINTS_FRAMES:
@@ -166,13 +176,27 @@ def zarr_table_margin(path: str | Path) -> float:
     return float(zarr.open_group(str(path), mode="r").attrs.get("table_margin", 0.0))
 
 
-def policy_points(clouds: np.ndarray, config: ObservationConfig, seed: int = 0) -> np.ndarray:
-    """Observation processing (module docstring): clouds [T, M, 3] base frame ->
-    [T, N_pol, 3] float32."""
+def policy_points(clouds: np.ndarray, config: ObservationConfig, seed: int = 0,
+                  ee_positions: np.ndarray | None = None) -> np.ndarray:
+    """Observation processing (module docstring): clouds [T, M, 3] base frame, and with
+    config.local_points the EE positions ee_positions [T, 3] -> [T, N_pol, 3] float32
+    (the local points last)."""
+    local = config.local_points
+    if local and ee_positions is None:
+        raise ConfigError("local_points: the observation needs each frame's EE position")
     out = np.empty((len(clouds), config.num_points, 3), np.float32)
     for t, cloud in enumerate(clouds):
         kept = cloud[cloud[:, 2] > config.crop_margin] if config.crop_margin > 0 else cloud
-        out[t] = sampling.downsample(kept, config.num_points, config.method, seed=seed + t)
+        if local < config.num_points:
+            out[t, :config.num_points - local] = sampling.downsample(
+                kept, config.num_points - local, config.method, seed=seed + t)
+        if local:
+            distance = np.linalg.norm(kept - np.asarray(ee_positions[t], np.float32), axis=1)
+            near = kept[distance < config.local_radius]
+            if not len(near):
+                near = kept[np.argsort(distance)[:local]]
+            out[t, config.num_points - local:] = sampling.downsample(
+                near, local, config.method, seed=seed + t)
     return out
 
 
@@ -199,7 +223,8 @@ def _processed_points(path: Path, points: zarr.Array, state: np.ndarray,
             stored = points[i:i + 256]
             for k in range(config.samplings):
                 out[k, i:i + len(stored)] = policy_points(
-                    stored, config, seed=SAMPLING_SEED_STRIDE * k + i)
+                    stored, config, seed=SAMPLING_SEED_STRIDE * k + i,
+                    ee_positions=state[i:i + len(stored), :3])
         return out
 
     if cache_dir is None:
