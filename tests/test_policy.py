@@ -11,15 +11,17 @@ import pytest
 import zarr
 
 from shapegen_jax.errors import ConfigError, DatasetError, GenerationError
-from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view, driven_widths, jittered
+from shapegen_jax.evaluation.closed_loop import PolicyController, camera_view, jittered
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.writer import EpisodeWriter, pose_rows, rows_to_poses
 from shapegen_jax.geometry.transforms import rot_y, rot_z
 from shapegen_jax.models.policy import FlowPolicy, PolicyModelConfig, point_features
-from shapegen_jax.policy.dataset import (ObservationConfig, action_chunks, in_points_frame,
+from shapegen_jax.policy.dataset import (Episodes, ObservationConfig, action_chunks, in_points_frame,
                                          load_episodes, policy_points, read_zarr,
                                          window_indices)
+from shapegen_jax.policy.gripper import driven_episode_widths, driven_widths, driver_step
 from shapegen_jax.policy.inference import Policy, predict_chunks
+from shapegen_jax.policy.population import Member, driven_rows, prepared
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.policy.store import load_policy, save_policy
 from shapegen_jax.browser.view import open_zarr
@@ -508,3 +510,68 @@ def test_local_points_come_from_near_the_gripper():
         policy_points(clouds, config)
     with pytest.raises(ConfigError, match=r"local_points: 40 is not in \[0, num_points"):
         ObservationConfig(num_points=32, local_points=40)
+
+
+def demo_widths():
+    """A hang demo's widths (m): open, pre-shaped down to 30 mm, closed to 9.2 mm in 8
+    frames, held, opened again."""
+    return np.concatenate([np.full(5, 0.085), np.linspace(0.085, 0.030, 20), np.full(10, 0.030),
+                           np.linspace(0.030, 0.0092, 8), np.full(20, 0.0092),
+                           np.linspace(0.0092, 0.030, 8), np.full(5, 0.030)])
+
+
+def test_driven_episode_widths_replay_the_driver_frame_by_frame():
+    """The training widths of width_driver_band: per episode, the driver's rule with the
+    least of the next `lookahead` widths as the narrowest to come; episodes do not see
+    each other; the closing is one step, at the first frame past half-way of its ramp."""
+    widths = demo_widths()
+    band, lookahead = 0.005, 15
+
+    def reference(w):
+        held, out = w[0], []
+        for t in range(len(w)):
+            held = float(driver_step(np.array([w[t]]), np.array([held]),
+                                     np.array([w[t:t + lookahead].min()]), band)[0])
+            out.append(held)
+        return np.array(out)
+
+    second = widths[::-1].copy()
+    both = driven_episode_widths(np.concatenate([widths, second]),
+                                 np.array([len(widths), 2 * len(widths)]), band, lookahead)
+    np.testing.assert_array_equal(both[:len(widths)], reference(widths))
+    np.testing.assert_array_equal(both[len(widths):], reference(second))
+    driven = both[:len(widths)]
+    assert set(np.round(driven, 9)) <= set(np.round(widths, 9))   # only recorded widths
+    closing = np.arange(35, 43)                                     # the 8-frame ramp
+    first_past_half = closing[np.argmax(widths[closing] < 0.5 * (0.030 + 0.0092))]
+    np.testing.assert_array_equal(driven[35:first_past_half], 0.030)   # held open till then
+    assert driven[first_past_half] == widths[first_past_half]
+    assert 0.0092 <= driven[50] < 0.0092 + band                       # closed to within the band
+    np.testing.assert_array_equal(driven_episode_widths(widths, np.array([len(widths)]), 0.0,
+                                                        lookahead), widths)
+    # The chunk driver of the rollouts is the same rule with one narrowest per chunk.
+    chunk = driven_widths(widths[None, 1:9], widths[:1], widths[1:16].min(keepdims=True), band)
+    assert chunk.shape == (1, 8)
+
+
+def test_population_trains_on_driven_widths():
+    """PolicyFitConfig.width_driver_band replaces the state's and the action's width
+    columns (action[t] is the row of t + 1) before the normalisers are fitted."""
+    widths = demo_widths()
+    frames = len(widths)
+    state = np.zeros((frames, 10), np.float32)
+    state[:, -1] = widths
+    action = np.concatenate([state[1:], state[-1:]])
+    episodes = Episodes(points=np.zeros((frames, 8, 3), np.float32), state=state,
+                        action=action, episode_ends=np.array([frames]), sources=["a"])
+    fit = dataclasses.replace(TINY_FIT, width_driver_band=0.005)
+    driven_state, driven_action = driven_rows(state, action, np.array([frames]), fit)
+    expected = driven_episode_widths(state[:, -1], np.array([frames]), 0.005,
+                                     fit.horizon - fit.obs_horizon + 1)
+    np.testing.assert_allclose(driven_state[:, -1], expected, atol=1e-7)
+    np.testing.assert_allclose(driven_action[:-1, -1], expected[1:], atol=1e-7)
+    assert not np.allclose(driven_state[:, -1], widths)
+    data, state_norm, _ = prepared(Member(episodes, 0), fit)
+    np.testing.assert_allclose(state_norm.unnormalize(data.state)[:, -1], expected, atol=1e-6)
+    with pytest.raises(ConfigError, match="width_driver_band: must be >= 0"):
+        dataclasses.replace(TINY_FIT, width_driver_band=-1.0)

@@ -18,19 +18,12 @@ executed actions are the predicted rows To-1 .. To-2+n_action_steps (the row at 
 the action of the current frame: the zarr's action[t] is the pose at t+1), turned into
 poses by Gram-Schmidt on the two rotation columns (writer.rows_to_poses).
 
-Gripper driver. The world's gripper closes on any narrowing command and lets go on
-any widening one (world/replay.py: a Robotiq closing on its force limit), while a learnt
-width creeps: it starts narrowing a few frames before the arm has arrived, and wanders
-by a millimetre or two while it holds (measured: README, "Policies"). A creep during
-the last centimetres of the descent is a grasp there, and the arm then drives the mug
-into the table; a wander is a release. So the executed width changes only when the
-command is past a threshold, as a gripper driver's command filter does: it narrows
-once the command is more than `gripper_deadband` (m) below the executed width and
-below half-way between it and the narrowest width of the predicted chunk (so a closing
-is one motion, late in the policy's own ramp), and widens once the command is more
-than `gripper_deadband` above the executed width.
-The demos' openings span 20-75 mm, far beyond it. gripper_deadband 0: the commands
-are executed as predicted.
+Gripper driver (policy/gripper.py, band `gripper_deadband`): a creep of the learnt
+width during the last centimetres of the descent would be a grasp there, and the arm
+would then drive the mug into the table; a wander would be a release. So the executed
+width narrows only once the command is past the band and half-way to the narrowest
+width of the predicted chunk, and widens only past the band. The demos' openings span
+20-75 mm, far beyond it. gripper_deadband 0: the commands are executed as predicted.
 """
 
 from __future__ import annotations
@@ -50,6 +43,7 @@ from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import cropped_clouds
 from shapegen_jax.generation.writer import EpisodeWriter, pose_rows, rows_to_poses
 from shapegen_jax.policy.dataset import ObservationConfig, in_points_frame, policy_points
+from shapegen_jax.policy.gripper import driven_widths
 from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.visualization.figures import point_sets_figure
 from shapegen_jax.world import expert as E
@@ -124,24 +118,6 @@ class PolicyController:
         # The state's last column is the width commanded last (pose_rows).
         return poses, driven_widths(executed[..., -1], state[:, -1, -1],
                                     rows[:, To - 1:, -1].min(1), self.gripper_deadband)
-
-
-def driven_widths(commands: np.ndarray, last: np.ndarray, narrowest: np.ndarray,
-                  band: float) -> np.ndarray:
-    """The widths the gripper driver executes (module docstring) for commands [B, K],
-    from the widths executed last [B], given the narrowest width of each predicted
-    chunk [B]. band 0: the commands themselves."""
-    if band <= 0:
-        return np.asarray(commands, np.float64)
-    out = np.empty(np.shape(commands), np.float64)
-    held = np.asarray(last, np.float64).copy()
-    for k in range(out.shape[1]):  # K = n_action_steps (8): a loop over chunk steps
-        command = commands[:, k]
-        narrows = (command < held - band) & (command < 0.5 * (held + narrowest))
-        widens = command > held + band
-        held = np.where(narrows | widens, command, held)
-        out[:, k] = held
-    return out
 
 
 def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: float = 1.0,

@@ -19,7 +19,8 @@ Observation processing (the same for training data and closed-loop rollouts):
      the other N_pol - L FPS of the whole cloud: FPS spreads 128 points over the rack,
      arm and mug, so only 7-16 lie within 5 cm of the EE as it reaches the rim
      (measured on a generated hang_mug episode, frames 20-44, where the stored 1024 hold
-     46-88), and the grasp height is read from those.
+     46-88), and the grasp height is read from those (off by default: it did not move
+     the closed loop either, README).
   3. with points_frame "gripper", each cloud is translated by minus that frame's EE
      position (the state's first three columns), so the policy sees the object where
      it is relative to the fingers, whatever the layout.
@@ -31,7 +32,8 @@ A policy trained on one sampling per frame learns the frames by their sampling p
 measured on one hang_mug demo, 2400 steps, the open-loop error of the executed rows is
 1.2 mm with the sampling it trained on and 7.9 mm (90th percentile 20 mm) when the same
 stored clouds are cut with another FPS seed, as every rendered frame of a rollout is;
-with 8 samplings it is 2.2 and 2.5 mm (README, "Policies").
+with 8 samplings it is 2.0 and 2.4 mm. The closed loop on the test mugs did not move
+with it, so it is off by default (README, "Sampling, local points").
 
 Sampler (DP3's SequenceSampler): an episode of L frames yields windows starting at
 -pad_before .. L - horizon + pad_after (inclusive); a window's slots before the episode

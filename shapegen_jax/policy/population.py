@@ -20,9 +20,10 @@ from typing import Sequence
 import jax
 import numpy as np
 
-from shapegen_jax.errors import ConfigError
-from shapegen_jax.policy.dataset import (Episodes, ObservationConfig, action_chunks,
-                                         window_indices)
+from shapegen_jax.errors import ConfigError, DatasetError
+from shapegen_jax.policy.dataset import (POSE_ROW_WIDTH, Episodes, ObservationConfig,
+                                         action_chunks, window_indices)
+from shapegen_jax.policy.gripper import driven_episode_widths
 from shapegen_jax.policy.inference import Policy
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.training.fit_policy import PolicyData, PolicyFitConfig, fit_policies
@@ -58,6 +59,8 @@ def prepared(member: Member, fit: PolicyFitConfig
     """(the member's normalised PolicyData, its state normaliser, its action normaliser)."""
     episodes, frames = member.episodes, member.train_frames
     state, action = episodes.state[:frames], episodes.action[:frames]
+    if fit.width_driver_band > 0:
+        state, action = driven_rows(state, action, member.train_ends, fit)
     windows = window_indices(member.train_ends, fit.horizon, fit.pad_before, fit.pad_after)
     chunks = action_chunks(action, state, windows, fit.obs_horizon, fit.action_frame)
     state_norm = LinearNormalizer.fit(state)
@@ -65,6 +68,27 @@ def prepared(member: Member, fit: PolicyFitConfig
     data = PolicyData(points=episodes.samplings[:, :frames], state=state_norm.normalize(state),
                       windows=windows, chunks=action_norm.normalize(chunks))
     return data, state_norm, action_norm
+
+
+def driven_rows(state: np.ndarray, action: np.ndarray, episode_ends: np.ndarray,
+                fit: PolicyFitConfig) -> tuple[np.ndarray, np.ndarray]:
+    """State and action rows [T, 10] with their width column replaced by the widths the
+    rollouts' gripper driver would execute (policy/gripper.py; a chunk's commands are
+    the Tp - To + 1 rows from the current frame on): the state a rollout feeds back.
+    The writer's layout: the width is the last column, action[t] is the row of t + 1."""
+    if state.shape[1] != POSE_ROW_WIDTH or action.shape[1] != POSE_ROW_WIDTH:
+        raise DatasetError(f"width_driver_band: needs the writer's pose rows ({POSE_ROW_WIDTH} "
+                           f"columns) as state and action, got {state.shape[1]} and "
+                           f"{action.shape[1]}")
+    held = driven_episode_widths(state[:, -1], episode_ends, fit.width_driver_band,
+                                 fit.horizon - fit.obs_horizon + 1).astype(np.float32)
+    following = np.concatenate([held[1:], held[-1:]])
+    last = np.zeros(len(held), bool)
+    last[np.asarray(episode_ends) - 1] = True
+    state, action = state.copy(), action.copy()
+    state[:, -1] = held
+    action[:, -1] = np.where(last, held, following)   # an episode's last row repeats itself
+    return state, action
 
 
 def train_population(members: Sequence[Member], fit: PolicyFitConfig,

@@ -34,7 +34,7 @@ from typing import Sequence
 import jax
 
 from shapegen_jax.demo import load_demo
-from shapegen_jax.errors import DatasetError
+from shapegen_jax.errors import ConfigError, DatasetError
 from shapegen_jax.evaluation.closed_loop import (evaluate_policy, grasp_offset_summary,
                                                  stored_generation)
 from shapegen_jax.generation.config import GenerationConfig
@@ -65,10 +65,12 @@ GENERATED = {"shapegen": {}, "nofwa": {"nofwa": True}, "nogac": {"nogac": True}}
 # training windows, 2400 steps): sinusoidal point features 12.7 -> 9.0 mm, per-slot
 # action limits -> 6.7 mm, the rate 1e-3 -> 3e-3 -> 6e-3: 3.9 and 3.1 mm (ManiFlow's
 # 1e-4 needs its many more steps). Relative action chunks (the fit's default). The
-# paper's size is models/policy.PAPER_SIZE.
+# widths trained on are the ones the rollouts' driver executes (width_driver_band =
+# gripper_deadband): on hang_mug it took the grasp height from a median -28.5 to -8.6 mm
+# of the expert's on the test mugs (README). The paper's size is models/policy.PAPER_SIZE.
 TABLE_FIT = PolicyFitConfig(
     steps=2400, steps_per_call=100, checkpoint_every=600, batch_size=64, learning_rate=6e-3,
-    warmup_steps=200, slot_limits=True,
+    warmup_steps=200, slot_limits=True, width_driver_band=0.005,
     model=PolicyModelConfig(width=64, depth=2, heads=4, state_width=32, encoder="maxpool",
                             point_frequencies=7))
 
@@ -96,6 +98,12 @@ class PolicyDataConfig:
     fit: PolicyFitConfig = TABLE_FIT  # their training.
     inference_steps: int = 10  # Euler steps per chunk (ManiFlow's configs; measured closer to the demos than 2 at this budget).
     gripper_deadband: float = 0.005  # m, the rollouts' gripper driver (evaluation/closed_loop.py); 0: raw widths.
+
+    def __post_init__(self):
+        if self.fit.width_driver_band not in (0.0, self.gripper_deadband):
+            raise ConfigError(f"fit.width_driver_band: {self.fit.width_driver_band} m, but the "
+                              f"rollouts' gripper_deadband is {self.gripper_deadband} m; the "
+                              "policies would train on widths their driver does not execute")
 
 
 @dataclasses.dataclass(frozen=True)

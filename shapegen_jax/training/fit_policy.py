@@ -66,6 +66,7 @@ class PolicyFitConfig:
     n_action_steps: int = 8  # actions executed per chunk (sets the sampler's pad_after).
     action_frame: str = "relative"  # targets: absolute rows | relative to the current state (policy/dataset.py).
     slot_limits: bool = False  # action normaliser limits per chunk slot, not only per dimension (policy/normalizer.py).
+    width_driver_band: float = 0.0  # m: train on the widths the rollouts' gripper driver with this band executes (policy/gripper.py; set it to the rollouts' gripper_deadband); 0: the recorded widths.
     model: PolicyModelConfig = PolicyModelConfig()  # the network.
 
     def __post_init__(self):
@@ -78,6 +79,8 @@ class PolicyFitConfig:
         if self.action_frame not in ACTION_FRAMES:
             raise ConfigError(f"action_frame: unknown '{self.action_frame}'; known: "
                               + ", ".join(ACTION_FRAMES))
+        if self.width_driver_band < 0:
+            raise ConfigError(f"width_driver_band: must be >= 0, got {self.width_driver_band}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
 
