@@ -21,7 +21,7 @@ from shapegen_jax.policy.dataset import (Episodes, ObservationConfig, action_chu
                                          window_indices)
 from shapegen_jax.policy.gripper import driven_episode_widths, driven_widths, driver_step
 from shapegen_jax.policy.inference import Policy, predict_chunks
-from shapegen_jax.policy.population import Member, driven_rows, prepared
+from shapegen_jax.policy.population import Member, active_frames, driven_rows, prepared
 from shapegen_jax.policy.normalizer import LinearNormalizer
 from shapegen_jax.policy.store import load_policy, save_policy
 from shapegen_jax.browser.view import open_zarr
@@ -575,3 +575,41 @@ def test_population_trains_on_driven_widths():
     np.testing.assert_allclose(state_norm.unnormalize(data.state)[:, -1], expected, atol=1e-6)
     with pytest.raises(ConfigError, match="width_driver_band: must be >= 0"):
         dataclasses.replace(TINY_FIT, width_driver_band=-1.0)
+
+
+def test_idle_frames_are_dropped_and_the_chain_stays_consistent():
+    """PolicyFitConfig.idle_tolerance: frames whose action row equals their state row
+    (holds) leave the training data, each episode keeps its last frame, the episodes'
+    ends follow, and every kept frame's action is the state of the next kept frame."""
+    z = np.concatenate([np.full(5, 0.2), np.linspace(0.2, 0.1, 11)[1:], np.full(6, 0.1),
+                        np.linspace(0.1, 0.15, 6)[1:], np.full(3, 0.15)])
+    lengths = [len(z), 12]
+    state = np.zeros((sum(lengths), 10), np.float32)
+    state[:len(z), 2], state[len(z):, 2] = z, np.linspace(0.3, 0.2, 12)
+    state[:, -1] = 0.085
+    nxt = np.concatenate([state[1:], state[-1:]])
+    ends = np.cumsum(lengths)
+    action = nxt.copy()
+    action[ends - 1] = state[ends - 1]        # an episode's last row repeats itself
+    keep = active_frames(state, action, ends, 1e-6)
+    assert keep[ends - 1].all()
+    # The first episode's holds go: 4 of the first 5 frames (the fifth moves on), the
+    # arrival at the bottom and 5 of the 6 there, the arrival at the top and the 3 there
+    # but the episode's last frame.
+    assert keep[:len(z)].sum() == len(z) - 4 - 6 - 3
+    assert keep[len(z):].all()                # the second moves in every frame
+    kept = np.flatnonzero(keep)
+    for first, second in zip(kept[:-1], kept[1:]):
+        if first not in ends - 1:
+            np.testing.assert_allclose(action[first], state[second], atol=1e-6)
+    frames = len(state)
+    episodes = Episodes(points=np.arange(frames, dtype=np.float32)[:, None, None]
+                        * np.ones((1, 8, 3), np.float32), state=state, action=action,
+                        episode_ends=ends, sources=["a", "b"])
+    data, state_norm, _ = prepared(Member(episodes, 0), dataclasses.replace(
+        TINY_FIT, idle_tolerance=1e-6))
+    np.testing.assert_allclose(state_norm.unnormalize(data.state), state[keep], atol=1e-6)
+    np.testing.assert_array_equal(data.points[0, :, 0, 0], kept)   # the clouds follow
+    assert data.windows.max() == keep.sum() - 1
+    with pytest.raises(ConfigError, match="idle_tolerance: must be >= 0"):
+        dataclasses.replace(TINY_FIT, idle_tolerance=-1.0)

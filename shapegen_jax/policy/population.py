@@ -57,15 +57,20 @@ class Member:
 def prepared(member: Member, fit: PolicyFitConfig
              ) -> tuple[PolicyData, LinearNormalizer, LinearNormalizer]:
     """(the member's normalised PolicyData, its state normaliser, its action normaliser)."""
-    episodes, frames = member.episodes, member.train_frames
+    episodes, frames, ends = member.episodes, member.train_frames, member.train_ends
     state, action = episodes.state[:frames], episodes.action[:frames]
+    points = episodes.samplings[:, :frames]
     if fit.width_driver_band > 0:
-        state, action = driven_rows(state, action, member.train_ends, fit)
-    windows = window_indices(member.train_ends, fit.horizon, fit.pad_before, fit.pad_after)
+        state, action = driven_rows(state, action, ends, fit)
+    if fit.idle_tolerance > 0:
+        keep = active_frames(state, action, ends, fit.idle_tolerance)
+        state, action, points = state[keep], action[keep], points[:, keep]
+        ends = np.cumsum(keep)[np.asarray(ends) - 1]
+    windows = window_indices(ends, fit.horizon, fit.pad_before, fit.pad_after)
     chunks = action_chunks(action, state, windows, fit.obs_horizon, fit.action_frame)
     state_norm = LinearNormalizer.fit(state)
     action_norm = LinearNormalizer.fit(chunks, event_dims=2 if fit.slot_limits else 1)
-    data = PolicyData(points=episodes.samplings[:, :frames], state=state_norm.normalize(state),
+    data = PolicyData(points=points, state=state_norm.normalize(state),
                       windows=windows, chunks=action_norm.normalize(chunks))
     return data, state_norm, action_norm
 
@@ -89,6 +94,25 @@ def driven_rows(state: np.ndarray, action: np.ndarray, episode_ends: np.ndarray,
     state[:, -1] = held
     action[:, -1] = np.where(last, held, following)   # an episode's last row repeats itself
     return state, action
+
+
+def active_frames(state: np.ndarray, action: np.ndarray, episode_ends: np.ndarray,
+                  tolerance: float) -> np.ndarray:
+    """Which frames to train on, [T] bool: every frame whose action row (the state row
+    of the next frame, in the writer's layout) differs from its state row by more than
+    `tolerance` in some column, and every episode's last frame.
+
+    Why: the scripted experts hold still (5 frames at the start, the arm at rest while
+    the fingers close, at the release, at the end), and with driven widths the closing
+    itself is one step. Windows inside a hold look alike but their targets differ by
+    how long the hold has lasted, so the policy learns their mean: a slow creep, which
+    closed loop carries the arm on past where the demo stopped. Dropping the held
+    frames joins the motion on either side, and the chain stays consistent: a kept
+    frame's action is the state of the next kept frame (a dropped frame's next state
+    equals its own). Real-robot pipelines drop no-op steps for the same reason."""
+    keep = np.abs(action - state).max(axis=1) > tolerance
+    keep[np.asarray(episode_ends) - 1] = True
+    return keep
 
 
 def train_population(members: Sequence[Member], fit: PolicyFitConfig,

@@ -67,6 +67,7 @@ class PolicyFitConfig:
     action_frame: str = "relative"  # targets: absolute rows | relative to the current state (policy/dataset.py).
     slot_limits: bool = False  # action normaliser limits per chunk slot, not only per dimension (policy/normalizer.py).
     width_driver_band: float = 0.0  # m: train on the widths the rollouts' gripper driver with this band executes (policy/gripper.py; set it to the rollouts' gripper_deadband); 0: the recorded widths.
+    idle_tolerance: float = 0.0  # drop the frames whose action row equals their state row to this (m and rotation-column units): the expert's holds, which no window can tell apart (policy/population.py); 0: keep every frame.
     model: PolicyModelConfig = PolicyModelConfig()  # the network.
 
     def __post_init__(self):
@@ -81,6 +82,8 @@ class PolicyFitConfig:
                               + ", ".join(ACTION_FRAMES))
         if self.width_driver_band < 0:
             raise ConfigError(f"width_driver_band: must be >= 0, got {self.width_driver_band}")
+        if self.idle_tolerance < 0:
+            raise ConfigError(f"idle_tolerance: must be >= 0, got {self.idle_tolerance}")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
 
