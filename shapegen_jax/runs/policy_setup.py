@@ -193,16 +193,37 @@ def data_key(zarrs: Sequence[Path]) -> str:
     return content_key(*[identity(p) for p in zarrs])
 
 
+def _plain(config) -> dict:
+    """A config as its JSON record reads back (tuples as lists)."""
+    return json.loads(json.dumps(to_dict(config)))
+
+
+def _as_trained(recorded, defaults) -> dict | None:
+    """A recorded config with the fields it lacks at their class defaults, nested
+    configs too: a record written before a field existed was trained as that field's
+    default, since a new field's default keeps the old behaviour (so adding an option
+    leaves finished policies current)."""
+    if not isinstance(recorded, dict):
+        return recorded
+    filled = _plain(defaults)
+    for name, value in recorded.items():
+        nested = getattr(defaults, name, None)
+        filled[name] = (_as_trained(value, nested) if dataclasses.is_dataclass(nested)
+                        else value)
+    return filled
+
+
 def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
              key: str) -> bool:
     try:
         record = policy_record(folder)
     except DatasetError:  # missing or unreadable: trained again
         return False
-    return (record.get("fit") == json.loads(json.dumps(to_dict(config.fit)))
+    return (_as_trained(record.get("fit"), PolicyFitConfig()) == _plain(config.fit)
             and record.get("sources") == [str(p) for p in sources]
             and record.get("data_key") == key
-            and record.get("observation") == to_dict(config.observation)
+            and _as_trained(record.get("observation"), ObservationConfig())
+            == _plain(config.observation)
             and record.get("inference_steps") == config.inference_steps)
 
 
