@@ -16,8 +16,10 @@ generated/policy_<task>_source (generation/source.py). "source" trains on the la
 
 Resuming. A zarr is remade when its recorded settings differ. A policy folder is
 reused when its policy.json records this fit config, these zarrs and their content
-(data_key); otherwise the task's population is trained again (from its orbax
-checkpoint if one of the same run exists). A rollout cell's entry is cached beside
+(data_key; fields the record lacks count as their defaults); otherwise the task's
+population is trained again (from its orbax checkpoint if one of the same run exists).
+The folder is per table, task, policy and seed, not per fit: a run with another fit in
+the same workspace replaces it. A rollout cell's entry is cached beside
 the results, keyed by the policy's record and the cell, so an interrupted table
 resumes at the first cell not yet judged.
 """
