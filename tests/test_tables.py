@@ -16,9 +16,10 @@ from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
 from shapegen_jax.runs import table_main, table_realism
-from shapegen_jax.runs.policy_setup import _as_trained, _plain, task_data, trained_policies
+from shapegen_jax.runs.policy_setup import recorded_config, task_data, trained_policies
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import PolicyFitConfig
+from shapegen_jax.utils.config_flags import to_dict
 from shapegen_jax.shapes.procedural import make_shape
 from shapegen_jax.utils.cache import code_digest, import_closure
 from shapegen_jax.world import expert as E
@@ -223,14 +224,15 @@ def test_a_policy_record_without_a_newer_field_reads_as_its_default():
     """A policy.json written before a fit field existed (here idle_tolerance and a model
     field) matches the config that sets them to their class defaults, and no other."""
     fit = table_main.TableMainConfig().policy.fit
-    old = _plain(fit)
+    old = to_dict(fit)
     del old["idle_tolerance"], old["model"]["mlp_ratio"]
-    assert _as_trained(old, PolicyFitConfig()) == _plain(fit)
+    assert recorded_config(PolicyFitConfig, old) == fit
     changed = dataclasses.replace(fit, idle_tolerance=1e-5)
-    assert _as_trained(old, PolicyFitConfig()) != _plain(changed)
+    assert recorded_config(PolicyFitConfig, old) != changed
     # The tables' point features are not the class default: a record without them
     # was trained without them.
     assert fit.model.point_frequencies != PolicyFitConfig().model.point_frequencies
     del old["model"]["point_frequencies"]
-    assert _as_trained(old, PolicyFitConfig()) != _plain(fit)
-    assert _as_trained(None, PolicyFitConfig()) is None
+    assert recorded_config(PolicyFitConfig, old) != fit
+    assert recorded_config(PolicyFitConfig, None) is None
+    assert recorded_config(PolicyFitConfig, {**old, "removed_field": 1}) is None

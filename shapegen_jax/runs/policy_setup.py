@@ -50,7 +50,7 @@ from shapegen_jax.runs import generate, inputs
 from shapegen_jax.runs.workspace import Workspace
 from shapegen_jax.training.fit_policy import PolicyFitConfig
 from shapegen_jax.utils.cache import code_digest, content_key
-from shapegen_jax.utils.config_flags import save_json, to_dict
+from shapegen_jax.utils.config_flags import from_dict, save_json, to_dict
 
 # The code that judges a rollout (its import closure keys the cached cells).
 CLOSED_LOOP_MODULE = evaluate_policy.__module__
@@ -195,24 +195,17 @@ def data_key(zarrs: Sequence[Path]) -> str:
     return content_key(*[identity(p) for p in zarrs])
 
 
-def _plain(config) -> dict:
-    """A config as its JSON record reads back (tuples as lists)."""
-    return json.loads(json.dumps(to_dict(config)))
-
-
-def _as_trained(recorded, defaults) -> dict | None:
-    """A recorded config with the fields it lacks at their class defaults, nested
-    configs too: a record written before a field existed was trained as that field's
-    default, since a new field's default keeps the old behaviour (so adding an option
-    leaves finished policies current)."""
+def recorded_config(cls, recorded):
+    """The config of class `cls` that a policy record's dict describes, fields it lacks
+    at their defaults (a record written before a field existed was trained as that
+    field's default, since a new field's default keeps the old behaviour; so adding an
+    option leaves finished policies current); None when the record is not one."""
     if not isinstance(recorded, dict):
-        return recorded
-    filled = _plain(defaults)
-    for name, value in recorded.items():
-        nested = getattr(defaults, name, None)
-        filled[name] = (_as_trained(value, nested) if dataclasses.is_dataclass(nested)
-                        else value)
-    return filled
+        return None
+    try:
+        return from_dict(cls, recorded)
+    except (KeyError, TypeError, ConfigError):  # a field since removed, or a bad value
+        return None
 
 
 def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
@@ -221,11 +214,11 @@ def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
         record = policy_record(folder)
     except DatasetError:  # missing or unreadable: trained again
         return False
-    return (_as_trained(record.get("fit"), PolicyFitConfig()) == _plain(config.fit)
+    return (recorded_config(PolicyFitConfig, record.get("fit")) == config.fit
             and record.get("sources") == [str(p) for p in sources]
             and record.get("data_key") == key
-            and _as_trained(record.get("observation"), ObservationConfig())
-            == _plain(config.observation)
+            and recorded_config(ObservationConfig, record.get("observation"))
+            == config.observation
             and record.get("inference_steps") == config.inference_steps)
 
 
