@@ -7,15 +7,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from shapegen_jax.errors import CheckpointError, ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig
-from shapegen_jax.models.warp import WarpModelConfig, with_prealign
+from shapegen_jax.geometry.cpd import CPDConfig, nonrigid_cpd
+from shapegen_jax.models.warp import WarpModelConfig, start_points, with_prealign
 from shapegen_jax.training import checkpoint as checkpoint_lib
 from shapegen_jax.training import losses
 from shapegen_jax.training.fit_sdf import SDFFitConfig, init_sdf_params, shape_keys
 from shapegen_jax.training.fit_warp import (WarpFitConfig, apply_warps, bbox_prealign,
-                                            fit_warps, init_warp_params)
+                                            fit_warps, init_warp_params, warp_start_fields)
 
 TINY_SDF = SDFModelConfig(num_levels=4, log2_table_size=10, min_resolution=4,
                           max_resolution=32, hidden_dim=16, num_hidden_layers=1)
@@ -292,7 +294,7 @@ def test_sharded_fit_equals_single_device(run_on_four_devices):
 def test_prealigned_warp_starts_as_the_per_axis_scaling():
     scale = bbox_prealign(np.array([1.0, 0.8, 0.6]), np.array([[1.0, 0.6, 0.9]]))
     np.testing.assert_allclose(scale, [[1.0, 0.75, 1.5]], rtol=1e-6)
-    params = with_prealign(init_warp_params(TINY.model, shape_keys(0, 1)), scale)
+    params = with_prealign(init_warp_params(TINY.model, shape_keys(0, 1)), {"scale": scale})
     points = np.random.default_rng(0).uniform(0.0, 1.0, (50, 3)).astype(np.float32)
     warped = apply_warps(TINY.model, params, points[None])[0]
     # The output layer starts at ~1e-5: the untrained warp is a(x), to that precision.
@@ -304,7 +306,7 @@ def test_fit_carries_its_prealign_scale_and_regularises_motion_away_from_it():
     scale = np.array([[1.0, 0.7, 1.3]], np.float32)
     config = dataclasses.replace(TINY, pointwise_weight=1e6)  # the LSTM may not move
     fitted = fit_warps(points, sdf, _targets(1), TINY_SDF, shape_keys(4, 1), config,
-                       source_counts=counts, prealign_scales=scale, progress=False)
+                       source_counts=counts, start_fields={"scale": scale}, progress=False)
     np.testing.assert_array_equal(np.asarray(fitted.params["prealign"]["scale"]), scale)
     warped = apply_warps(TINY.model, fitted.params, points[:, :200])[0]
     # Pinned by the pointwise term, the warp stays the pre-alignment, not the identity.
@@ -312,7 +314,67 @@ def test_fit_carries_its_prealign_scale_and_regularises_motion_away_from_it():
     moved = np.linalg.norm(warped - start, axis=1)
     # (Adam's steps have a fixed size whatever the weight, so "still" is ~lr x steps.)
     assert moved.mean() < 0.01 < 0.05 < np.linalg.norm(start - points[0, :200], axis=1).mean()
-    off = dataclasses.replace(config, prealign=False)
-    plain = fit_warps(points, sdf, _targets(1), TINY_SDF, shape_keys(4, 1), off,
-                      source_counts=counts, prealign_scales=scale, progress=False)
+    plain = fit_warps(points, sdf, _targets(1), TINY_SDF, shape_keys(4, 1), config,
+                      source_counts=counts, progress=False)
     np.testing.assert_array_equal(np.asarray(plain.params["prealign"]["scale"]), 1.0)
+    off = dataclasses.replace(config, prealign=False)
+    extents = (np.array([1.0, 0.8, 0.6]), np.array([[1.0, 0.6, 0.9]]))
+    np.testing.assert_array_equal(warp_start_fields(None, None, *extents, off)["scale"], 1.0)
+    np.testing.assert_allclose(warp_start_fields(None, None, *extents, config)["scale"],
+                               [[1.0, 0.75, 1.5]], rtol=1e-6)
+
+
+# --- the CPD start --------------------------------------------------------------------
+
+CPD_START = dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, start_centres=120),
+                                start_iterations=30)
+
+
+def _blob(n, seed):
+    """n points on an ellipsoid inside the unit cube [n, 3]."""
+    direction = np.random.default_rng(seed).normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    return 0.5 + direction * np.array([0.3, 0.25, 0.2])
+
+
+def test_start_field_is_the_scaling_then_the_cpd_displacement():
+    source, target = _blob(300, 0), _blob(300, 1) * np.array([1.0, 1.1, 0.9]) + 0.02
+    field = nonrigid_cpd(source[:40], target[:40], CPDConfig(max_iterations=20))
+    points = np.random.default_rng(2).uniform(0.2, 0.8, (64, 3))
+    start = {"scale": np.ones(3, np.float32), "centres": field.source, "weights": field.weights,
+             "width": np.float32(field.beta)}
+    got = start_points({k: jnp.asarray(v, jnp.float32) for k, v in start.items()},
+                       jnp.asarray(points, jnp.float32))
+    # float32 (the weights cancel across the wide kernel): 1e-4 of the cube.
+    np.testing.assert_allclose(np.asarray(got), field.transform(points), atol=1e-4)
+
+
+def test_cpd_start_moves_the_source_onto_the_target_and_the_untrained_warp_is_it():
+    source = _blob(400, 0)
+    # The same points stretched and shifted: target[i] is where source[i] belongs.
+    target = 0.5 + (source - 0.5) * np.array([1.0, 0.8, 1.2]) + [0.03, 0.0, -0.02]
+    extents = (np.ptp(source, 0), np.ptp(target, 0)[None])
+    scaled_only = warp_start_fields(source, target[None], *extents, TINY)
+    fields = warp_start_fields(source, target[None], *extents, CPD_START)
+    assert set(fields) == {"scale", "centres", "weights", "width"}
+    assert fields["centres"].shape == fields["weights"].shape == (1, 120, 3)
+    np.testing.assert_array_equal(fields["scale"], scaled_only["scale"])
+    scaled = np.asarray(start_points({"scale": jnp.asarray(fields["scale"][0])},
+                                     jnp.asarray(source, jnp.float32)))
+    field = {k: jnp.asarray(v[0]) for k, v in fields.items()}
+    moved = np.asarray(start_points(field, jnp.asarray(source, jnp.float32)))
+    # The bbox scaling takes the stretch but not the shift; CPD's field takes the shift.
+    error_scaled = np.linalg.norm(scaled - target, axis=1).mean()
+    error_moved = np.linalg.norm(moved - target, axis=1).mean()
+    assert error_moved < 0.75 * error_scaled and error_scaled > 0.03
+    params = with_prealign(init_warp_params(CPD_START.model, shape_keys(0, 1)), fields)
+    warped = apply_warps(CPD_START.model, params, source[None].astype(np.float32))[0]
+    np.testing.assert_allclose(warped, moved, atol=1e-3)  # the output layer starts at ~1e-5
+
+
+def test_fit_rejects_start_fields_of_the_wrong_shape():
+    points, sdf, counts = _sources([300])
+    with pytest.raises(ConfigError, match=r"start_fields\['centres'\] must have shape \(1, 120, 3\)"):
+        fit_warps(points, sdf, _targets(1), TINY_SDF, shape_keys(4, 1), CPD_START,
+                  source_counts=counts, start_fields={"scale": np.ones((1, 3))},
+                  progress=False)

@@ -48,8 +48,9 @@ from shapegen_jax.training import loop
 from shapegen_jax.training.checkpoint import local_checkpointer
 from shapegen_jax.training.fit_sdf import (SDFFitConfig, fit_sdfs, init_sdf_params,
                                            stack_samples)
-from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, bbox_prealign,
-                                            fit_warps, init_warp_params, near_surface)
+from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, fit_warps,
+                                            init_warp_params, near_surface,
+                                            warp_start_fields)
 from shapegen_jax.utils import distributed
 from shapegen_jax.utils.cache import ContentCache, content_key
 from shapegen_jax.utils.config_flags import from_dict, to_dict
@@ -287,19 +288,15 @@ class ShapeLibrary:
         sdf = np.zeros((len(near), size), np.float32)
         for k, (p, d) in enumerate(near):
             points[k, :len(p)], sdf[k, :len(d)] = p, d
-        surfaces = {}
-        if self.config.warp.coverage_weight > 0:  # L_cov: each scan's surface, the template's
-            template = _surface(self.records[0], self.config)
-            surfaces = {"source_surface": np.stack([_surface(r, self.config) for r in records]),
-                        "target_surface": np.stack([template] * len(records))}
+        # Each scan's surface and the template's: for L_cov and the CPD start.
+        surfaces = _surface_pair(records, [self.records[0]] * len(records), self.config)
         result = fit_warps(points, sdf, _take(self.sdf_params, np.zeros(len(records), int)),
                            self.config.sdf.model,
                            _stack_keys(self.seed, [r.name for r in records]), self.config.warp,
                            source_counts=np.array([len(p) for p, _ in near], np.int32),
-                           **surfaces,
-                           prealign_scales=bbox_prealign(
-                               np.stack([_extents(r) for r in records]),
-                               [_extents(self.records[0])] * len(records)),
+                           **_coverage(surfaces, self.config),
+                           start_fields=_start_fields(records, [self.records[0]] * len(records),
+                                                      surfaces, self.config),
                            checkpoint_dir=checkpoint_dir, progress=progress, mesh=mesh,
                            names=[f"{r.name}->{self.names[0]}" for r in records])
         seconds = time.perf_counter() - began
@@ -591,11 +588,11 @@ def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], t
     samples = training_samples(template.mesh_unit, config.samples, cache_dir=sample_cache)
     points, sdf = near_surface(samples.points, samples.sdf, config.warp_band)
     names = [r.name for r in targets]
+    surfaces = _surface_pair(template, targets, config)
     result = fit_warps(points, sdf, target_params, config.sdf.model,
                        _stack_keys(seed, [f"{template.name}->{n}" for n in names]),
-                       config.warp, **_surface_pair(template, targets, config),
-                       prealign_scales=bbox_prealign(_extents(template),
-                                                     [_extents(r) for r in targets]),
+                       config.warp, **_coverage(surfaces, config),
+                       start_fields=_start_fields(template, targets, surfaces, config),
                        checkpoint_dir=checkpoint_dir, progress=progress, names=names,
                        mesh=mesh)
     metrics = [dict({f"warp_final_{term}": float(result.losses[k, -1, i])
@@ -621,12 +618,34 @@ def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
                                          sheet_wall=config.warp_sheet_wall), axis=1)
 
 
-def _surface_pair(source: ShapeRecord, targets: Sequence[ShapeRecord],
-                  config: LibraryConfig) -> dict:
-    """fit_warps' source_surface and target_surface keywords for L_cov of warps from one
-    source: points on the unit-cube surfaces, [Ns, 3] and [K, Nt, 3]; none when the
-    warps do not use L_cov."""
-    if config.warp.coverage_weight <= 0:
+def _surface_pair(sources: ShapeRecord | Sequence[ShapeRecord],
+                  targets: Sequence[ShapeRecord], config: LibraryConfig) -> dict:
+    """Unit-cube surface points of warps' sources (one shared source, or a sequence of
+    one per target) and targets: {"source_surface": [Ns, w] or [K, Ns, w], "target_surface": [K, Nt, w]}
+    (`_surface`), for L_cov and the CPD start; {} when the warps use neither."""
+    if config.warp.coverage_weight <= 0 and not config.warp.model.start_centres:
         return {}
-    return {"source_surface": _surface(source, config),
-            "target_surface": np.stack([_surface(r, config) for r in targets])}
+    cached = {}  # a shape appears many times as a plug's target: sample it once
+    surface = lambda r: cached.setdefault(id(r), _surface(r, config))  # noqa: E731
+    shared = isinstance(sources, ShapeRecord)
+    return {"source_surface": (surface(sources) if shared
+                               else np.stack([surface(r) for r in sources])),
+            "target_surface": np.stack([surface(r) for r in targets])}
+
+
+def _coverage(surfaces: dict, config: LibraryConfig) -> dict:
+    """fit_warps' surface keywords for L_cov: `surfaces` when the warps use it, else {}."""
+    return surfaces if config.warp.coverage_weight > 0 else {}
+
+
+def _start_fields(sources: ShapeRecord | Sequence[ShapeRecord],
+                  targets: Sequence[ShapeRecord], surfaces: dict,
+                  config: LibraryConfig) -> dict:
+    """fit_warps' start_fields for warps sources -> targets (`warp_start_fields`;
+    sources as in `_surface_pair`): the bbox scaling, and CPD of the surfaces in
+    `surfaces` when the model has centres."""
+    source_extents = (_extents(sources) if isinstance(sources, ShapeRecord)
+                      else np.stack([_extents(r) for r in sources]))
+    return warp_start_fields(surfaces.get("source_surface"), surfaces.get("target_surface"),
+                             source_extents,
+                             np.stack([_extents(r) for r in targets]), config.warp)

@@ -32,6 +32,13 @@ Choices the paper leaves open, and what this module does:
     The LSTM learns the rest, and the regularisers measure its displacement from a q,
     not from q. Real mugs' aspect ratios differ by up to a third; measured alone, the
     pre-alignment changed the real-mug keypoint error by nothing (README).
+  * CPD start (not in the paper; `start_centres` > 0). After the scaling, a fixed
+    Gaussian RBF field v(y) = sum_m exp(-|y - c_m|^2 / (2 w^2)) W_m moves the point
+    further: `fit_warp.py` fits it by non-rigid CPD of the scaled source surface onto the
+    target's (geometry/cpd.py), so the warp starts from a coarse global correspondence
+    (a kettle's spout moved out and up onto the other's) and the LSTM only refines it.
+    Centres, weights and width live in the same fixed collection; zero weights (the
+    init) are no motion.
 
 Usage:
     model = make_warp_model(WarpModelConfig())
@@ -47,6 +54,7 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from shapegen_jax.errors import ConfigError
 
@@ -69,6 +77,8 @@ class WarpModelConfig:
     hidden_size: int = 64  # LSTM hidden size H (paper/DIT: 512; 64 measured as the CPU default).
     steps: int = 8  # LSTM steps S, a multiple of 4 (paper/DIT: 8).
     residual: bool = True  # feed the original point to every step beside the current one.
+    # M: RBF centres of the fixed CPD start field (0: the per-axis scaling alone).
+    start_centres: int = 0
 
     def __post_init__(self):
         if self.hidden_size <= 0:
@@ -168,8 +178,9 @@ class LSTMWarp(nn.Module):
         chex.assert_rank(points, 2)
         chex.assert_axis_dimension(points, 1, 3)
         c = self.config
-        scale = self.variable(PREALIGN, "scale", jnp.ones, (3,), points.dtype).value
-        start = 2.0 * (points - 0.5) * scale
+        start_field = {name: self.variable(PREALIGN, name, lambda v=value: jnp.asarray(v[0]))
+                       .value for name, value in identity_start(c, 1).items()}
+        start = 2.0 * (start_points(start_field, points) - 0.5)
         zeros = jnp.zeros((points.shape[0], c.hidden_size), points.dtype)
         # One step module scanned S times with shared parameters: a rolled loop compiles
         # in about half the time of an unrolled one.
@@ -182,16 +193,41 @@ class LSTMWarp(nn.Module):
         return intermediates[-1], intermediates
 
 
-def with_prealign(params: dict, scale: jax.Array) -> dict:
-    """Warp params (one warp, or stacked [K, ...] with scale [K, 3]) with their
-    pre-alignment scale replaced by `scale` [3] / [K, 3]."""
-    return {**params, PREALIGN: {"scale": jnp.asarray(scale, jnp.float32)}}
+def identity_start(config: WarpModelConfig, num_warps: int) -> dict:
+    """The fixed start of K warps that moves no point: {"scale": ones [K, 3]} and, with
+    start_centres M, "centres" and "weights" zeros [K, M, 3], "width" ones [K]."""
+    field = {"scale": np.ones((num_warps, 3), np.float32)}
+    if config.start_centres:
+        field.update(centres=np.zeros((num_warps, config.start_centres, 3), np.float32),
+                     weights=np.zeros((num_warps, config.start_centres, 3), np.float32),
+                     width=np.ones((num_warps,), np.float32))
+    return field
+
+
+def with_prealign(params: dict, start_field: dict) -> dict:
+    """Warp params (one warp, or stacked [K, ...]) with their fixed start replaced by
+    `start_field`: {"scale": [3]} and, with start_centres, "centres" [M, 3], "weights"
+    [M, 3], "width" [] (each with a leading K when stacked)."""
+    return {**params, PREALIGN: {k: jnp.asarray(v, jnp.float32)
+                                 for k, v in start_field.items()}}
+
+
+def start_points(start_field: dict, points: jax.Array) -> jax.Array:
+    """The fixed start a(x) of one warp: points [N, 3] (unit cube) scaled per axis about
+    the cube centre, then moved by the RBF field where there is one. Returns [N, 3]."""
+    scaled = 0.5 + (points - 0.5) * start_field["scale"]
+    if "centres" not in start_field:
+        return scaled
+    centres = start_field["centres"]
+    squared = (jnp.sum(scaled ** 2, -1, keepdims=True) + jnp.sum(centres ** 2, -1)
+               - 2.0 * scaled @ centres.T)  # [N, M]
+    kernel = jnp.exp(-jnp.maximum(squared, 0.0) / (2.0 * start_field["width"] ** 2))
+    return scaled + kernel @ start_field["weights"]
 
 
 def prealigned(params: dict, points: jax.Array) -> jax.Array:
-    """The start of one warp, a(x): points [N, 3] (unit cube) scaled per axis about the
-    cube centre by the warp's pre-alignment. Returns [N, 3]."""
-    return 0.5 + (points - 0.5) * params[PREALIGN]["scale"]
+    """The start of one warp, a(x), for points [N, 3] (unit cube). Returns [N, 3]."""
+    return start_points(params[PREALIGN], points)
 
 
 def make_warp_model(config: WarpModelConfig) -> nn.Module:

@@ -39,9 +39,10 @@ import numpy as np
 import optax
 
 from shapegen_jax.errors import ConfigError
+from shapegen_jax.geometry.cpd import CPDConfig, nonrigid_cpd
 from shapegen_jax.models.sdf import SDFModelConfig, make_sdf_model
 from shapegen_jax.models.warp import (NUM_INTERMEDIATES, WarpModelConfig, make_warp_model,
-                                      prealigned, with_prealign)
+                                      identity_start, prealigned, with_prealign)
 from shapegen_jax.training import loop, losses
 from shapegen_jax.training.checkpoint import fingerprint
 from shapegen_jax.utils.config_flags import to_dict
@@ -77,6 +78,11 @@ class WarpFitConfig:
     # better on two-sheet walls, broken on a single sheet; README, off by default).
     coverage_normals: bool = False
     prealign: bool = True  # start from the per-axis bbox scaling source -> target (not in the paper).
+    # With model.start_centres = M > 0, the start field is non-rigid CPD of M surface
+    # points of the scaled source onto M of the target (geometry/cpd.py), with these:
+    start_alpha: float = 2.0  # CPD's motion-coherence weight lambda.
+    start_beta: float = 2.0  # CPD's kernel width (unit cube), also the field's width.
+    start_iterations: int = 50  # CPD's EM iterations.
     steps_per_call: int = 50  # steps fused in one jitted lax.scan between progress updates.
     checkpoint_every: int = 500  # steps between orbax checkpoints (0 disables them).
 
@@ -131,6 +137,50 @@ def bbox_prealign(source_extents: np.ndarray, target_extents: np.ndarray) -> np.
             / np.asarray(source_extents, np.float64)).astype(np.float32)
 
 
+def warp_start_fields(source_surfaces: np.ndarray | None,
+                      target_surfaces: np.ndarray | None,
+                      source_extents: np.ndarray, target_extents: np.ndarray,
+                      config: WarpFitConfig, seed: int = 0) -> dict:
+    """The fixed starts of K warps source -> target_k, for `fit_warps`' start_fields.
+
+    source_surfaces: [Ns, 3] (one source) or [K, Ns, 3] surface points, unit cube;
+    target_surfaces: [K, Nt, 3]; source_extents: [3] or [K, 3], target_extents: [K, 3]
+    (unit-cube bounding boxes). Returns {"scale": [K, 3]} (`bbox_prealign` when
+    config.prealign, else ones) and, with config.model.start_centres = M > 0, the CPD
+    field of each warp: "centres" [K, M, 3] (M scaled source points), "weights" [K, M, 3],
+    "width" [K]. M points of each side are drawn with `seed`; the surfaces are only
+    read when M > 0 (None otherwise).
+    """
+    target_extents = np.asarray(target_extents, np.float64)
+    num_warps = target_extents.shape[0]
+    scales = (np.broadcast_to(bbox_prealign(source_extents, target_extents), (num_warps, 3))
+              if config.prealign else np.ones((num_warps, 3)))
+    fields = {"scale": np.asarray(scales, np.float32)}
+    m = config.model.start_centres
+    if not m:
+        return fields
+    target_surfaces = np.asarray(target_surfaces, np.float64)[..., :3]
+    sources = np.broadcast_to(np.asarray(source_surfaces, np.float64)[..., :3],
+                              (num_warps,) + np.shape(source_surfaces)[-2:-1] + (3,))
+    cpd_config = CPDConfig(num_points=m, alpha=config.start_alpha, beta=config.start_beta,
+                           max_iterations=config.start_iterations)
+    rng = np.random.default_rng(seed)
+    centres, weights = [], []
+    for source, target, scale in zip(sources, target_surfaces, scales):
+        if len(source) < m or len(target) < m:
+            raise ConfigError(f"warp start: start_centres={m} needs that many surface "
+                              f"points per shape, got {len(source)} and {len(target)}")
+        moving = 0.5 + (source[rng.choice(len(source), m, replace=False)] - 0.5) * scale
+        field = nonrigid_cpd(moving, target[rng.choice(len(target), m, replace=False)],
+                             cpd_config)
+        centres.append(field.source)
+        weights.append(field.weights)
+    fields.update(centres=np.asarray(centres, np.float32),
+                  weights=np.asarray(weights, np.float32),
+                  width=np.full((num_warps,), config.start_beta, np.float32))
+    return fields
+
+
 def near_surface(points: np.ndarray, sdf: np.ndarray,
                  band: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
     """The training inputs of a warp: samples with |sdf| <= band (paper: grid, 0.2).
@@ -150,7 +200,7 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
 
     def loss_fn(warp_params, batch, step):
         target_params, points = batch["target_params"], batch["points"]
-        # The scale is data, not a parameter: no gradient reaches it.
+        # The start is data, not a parameter: no gradient reaches it.
         warp_params = with_prealign(warp_params, batch["prealign"])
         start = prealigned(warp_params, points)
         warped, levels = warp_apply(warp_params, points)
@@ -191,7 +241,8 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
 def _objective(config: WarpFitConfig, sdf_model: SDFModelConfig) -> loop.Objective:
     """One warp's init, batch draw and loss (cached: it keys the compiled chunk).
 
-    data: {"target_params": one target SDF's params, "prealign": [3], "points": [N, 3],
+    data: {"target_params": one target SDF's params, "prealign": the start field
+    (`warp_start_fields`), "points": [N, 3],
     "source_sdf": [N],
     "count": [], "source_surface": [Ns, 3], "target_surface": [Nt, 3]} ([.., 6] with
     outward normals under coverage_normals); a batch is
@@ -234,7 +285,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
               sdf_model: SDFModelConfig, keys: jax.Array, config: WarpFitConfig,
               source_counts: jax.Array | None = None,
               source_surface: jax.Array | None = None, target_surface: jax.Array | None = None,
-              prealign_scales: np.ndarray | None = None,
+              start_fields: dict | None = None,
               checkpoint_dir: Path | str | None = None, mesh: Mesh | None = None,
               progress: bool = True, names: list[str] | None = None,
               on_chunk: loop.OnChunk | None = None) -> WarpFitResult:
@@ -251,8 +302,8 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
     source_surface: [Ns, 3] (shared) or [K, Ns, 3] points on the source surface, and
     target_surface: [K, Nt, 3] points on each target's surface (unit cube of each side),
       for L_cov; needed when config.coverage_weight > 0, ignored otherwise.
-    prealign_scales: [K, 3] per-axis scale each warp starts from (`bbox_prealign`); used
-      when config.prealign, None: no scaling.
+    start_fields: the fixed start of each warp, stacked (`warp_start_fields`); None: the
+      identity.
     checkpoint_dir: where orbax checkpoints go; an interrupted fit with the same inputs
       and config resumes from the latest one.
     mesh: a Mesh with a "shapes" axis to shard over; None: all local devices.
@@ -300,18 +351,23 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         source_surface = np.zeros(((num_warps,) if not shared else ()) + (1, 3), np.float32)
         target_surface = np.zeros((num_warps, 1, 3), np.float32)
 
-    scales = np.ones((num_warps, 3), np.float32)
-    if config.prealign and prealign_scales is not None:
-        scales = np.asarray(prealign_scales, np.float32)
-        chex.assert_shape(scales, (num_warps, 3))
+    identity = identity_start(config.model, num_warps)
+    starts = {k: np.asarray(v, np.float32) for k, v in (start_fields or identity).items()}
+    for name, leaf in identity.items():
+        if name not in starts or starts[name].shape != leaf.shape:
+            raise ConfigError(f"fit_warps: start_fields['{name}'] must have shape "
+                              f"{tuple(leaf.shape)} (model.start_centres="
+                              f"{config.model.start_centres}), got "
+                              f"{getattr(starts.get(name), 'shape', 'nothing')}")
     # Host-side slices: eager slicing of device arrays would compile one program each.
     target_sample = [np.asarray(leaf).reshape(num_warps, -1)[:, :4096]
                      for leaf in jax.tree_util.tree_leaves(target_sdf_params)]
     run_id = fingerprint(to_dict(config), to_dict(sdf_model), np.asarray(keys),
                          source_counts, source_points[..., :64, :], source_sdf[..., :64],
-                         source_surface[..., :64, :], target_surface[:, :64], scales,
+                         source_surface[..., :64, :], target_surface[:, :64],
+                         *[starts[k] for k in sorted(starts)],
                          *target_sample)
-    data = {"target_params": target_sdf_params, "prealign": scales, "points": source_points,
+    data = {"target_params": target_sdf_params, "prealign": starts, "points": source_points,
             "source_sdf": source_sdf, "count": source_counts,
             "source_surface": source_surface, "target_surface": target_surface}
     result = loop.train(
@@ -319,7 +375,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         shared=("points", "source_sdf", "source_surface") if shared else (),
         checkpoint_dir=checkpoint_dir, mesh=mesh, on_chunk=on_chunk, progress=progress,
         names=names, desc=f"fit {num_warps} warp" + ("s" if num_warps > 1 else ""))
-    return WarpFitResult(params=with_prealign(result.params, scales), losses=result.terms,
+    return WarpFitResult(params=with_prealign(result.params, starts), losses=result.terms,
                          totals=result.totals,
                          seconds=result.seconds)
 
