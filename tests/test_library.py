@@ -114,6 +114,28 @@ def test_save_load_round_trip_gives_identical_map_points(library, plugged, tmp_p
         loaded.map_from_template(points, 2), library.map_from_template(points, 2))
 
 
+def test_cpd_start_library_saves_loads_and_plugs(tmp_path):
+    """Warps with a CPD start (model.start_centres) carry their fitted field through
+    save and load, and plug warps get one too."""
+    config = dataclasses.replace(TINY, warp=dataclasses.replace(
+        TINY.warp, model=dataclasses.replace(TINY.warp.model, start_centres=48),
+        start_iterations=10, coverage_weight=0.0))
+    meshes = [ellipsoid([0.05, 0.05, 0.05]), box([0.08, 0.06, 0.1])]
+    built = ShapeLibrary.build(meshes, config=config, category="blob", progress=False)
+    start = built.warp_params["prealign"]
+    assert start["centres"].shape == (2, 48, 3)
+    assert np.abs(np.asarray(start["weights"][1])).max() > 0  # CPD moved the template
+    np.testing.assert_array_equal(np.asarray(start["weights"][0]), 0)  # slot 0: identity
+    plugged = built.plug(ellipsoid(PLUGGED_BLOB), progress=False)
+    assert np.abs(np.asarray(plugged.warp_params["prealign"]["weights"])).max() > 0
+    points = plugged.record.mesh.vertices[:30]
+    built.save(tmp_path / "lib")
+    loaded = ShapeLibrary.load(tmp_path / "lib")
+    np.testing.assert_array_equal(
+        dataclasses.replace(plugged, library=loaded).map_points(points, [0, 1]),
+        plugged.map_points(points, [0, 1]))
+
+
 def test_plug_cache_reuses_the_warp_and_misses_on_another_shape(library, plugged,
                                                                  plug_cache):
     again = library.plug(ellipsoid(PLUGGED_BLOB), progress=False, cache_dir=plug_cache)

@@ -17,7 +17,7 @@ from shapegen_jax.correspondence.baselines import (BASELINE_REFINE, CPDConfig, F
                                                    library_refiner, map_in_blocks,
                                                    uniform_scaling)
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.library.library import LibraryConfig, PluggedShape, ShapeLibrary
+from shapegen_jax.library import LibraryConfig, PluggedShape, ShapeLibrary
 from shapegen_jax.shapes.sample_cache import training_samples
 from shapegen_jax.shapes.sources import ShapeRecord
 from shapegen_jax.training.fit_warp import near_surface

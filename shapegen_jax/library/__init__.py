@@ -1,6 +1,7 @@
 """The Shape Library: stacked SDFs and template warps, plug-in and composite warps."""
 
 from shapegen_jax.library.composite import RefineConfig
-from shapegen_jax.library.library import LibraryConfig, PluggedShape, ShapeLibrary
+from shapegen_jax.library.fitting import LibraryConfig
+from shapegen_jax.library.library import PluggedShape, ShapeLibrary
 
 __all__ = ["LibraryConfig", "PluggedShape", "RefineConfig", "ShapeLibrary"]

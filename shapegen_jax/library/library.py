@@ -18,12 +18,14 @@ On disk a library is one directory:
                       metrics), template, the config
     meshes/<name>.ply each shape in metres, canonical frame
     params/           orbax checkpoint of {"sdf": stacked, "warp": stacked}
+
+The fits that fill a library (and what determines them, `LibraryConfig`) are in
+`fitting.py`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 import shutil
@@ -38,20 +40,14 @@ from jax.sharding import Mesh
 import trimesh
 
 from shapegen_jax.errors import CheckpointError, ConfigError
-from shapegen_jax.library.composite import (RefineConfig, make_composite_warp,
-                                            make_template_warp, to_metric)
+from shapegen_jax.library.composite import make_composite_warp, make_template_warp, to_metric
+from shapegen_jax.library.fitting import (LibraryConfig, fit_plug_warps, fit_shape_sdfs,
+                                          fit_template_warps, shape_key, stack_keys)
 from shapegen_jax.shapes.mesh_io import Normalization
-from shapegen_jax.shapes.sample_cache import training_samples
-from shapegen_jax.shapes.samplers import SDFSampleConfig, sample_surface
 from shapegen_jax.shapes.sources import ShapeLike, ShapeRecord, as_record
-from shapegen_jax.training import loop
 from shapegen_jax.training.checkpoint import local_checkpointer
-from shapegen_jax.training.fit_sdf import (SDFFitConfig, fit_sdfs, init_sdf_params,
-                                           stack_samples)
-from shapegen_jax.training.fit_warp import (LOSS_TERMS, WarpFitConfig, fit_warps,
-                                            init_warp_params, near_surface,
-                                            warp_start_fields)
-from shapegen_jax.utils import distributed
+from shapegen_jax.training.fit_sdf import init_sdf_params
+from shapegen_jax.training.fit_warp import init_warp_params
 from shapegen_jax.utils.cache import ContentCache, content_key
 from shapegen_jax.utils.config_flags import from_dict, to_dict
 
@@ -59,33 +55,6 @@ MANIFEST = "manifest.json"
 FORMAT_VERSION = 2  # 2: warps carry a pre-alignment scale
 PLUG_NAMESPACE = "plugs"  # plug cache entries: <cache root>/plugs/<key>/warp.npz
 PLUG_FILE = "warp.npz"
-
-
-@dataclasses.dataclass(frozen=True)
-class LibraryConfig:
-    """Everything that determines a library's networks."""
-
-    samples: SDFSampleConfig = SDFSampleConfig()
-    sdf: SDFFitConfig = SDFFitConfig()
-    warp: WarpFitConfig = WarpFitConfig()
-    warp_band: float = 0.2  # warp inputs: source samples with |sdf| <= band (paper: 0.2).
-    warp_surface_points: int = 50_000  # surface points per shape drawn from for L_cov.
-    # With warp.coverage_normals: a surface point whose inward ray meets nothing within
-    # this (unit cube) is a single sheet, and its normal is not trusted (the shared
-    # mugs' walls are 0.03-0.07 thick, their cavities 0.4 and more across).
-    warp_sheet_wall: float = 0.15
-    refine: RefineConfig = RefineConfig()
-
-
-def shape_key(seed: int, name: str) -> jax.Array:
-    """A shape's key depends on the run seed and its name only, so a shape added later
-    gets the key it would have had in the original build."""
-    salt = int(hashlib.sha256(name.encode()).hexdigest()[:7], 16)
-    return jax.random.fold_in(jax.random.PRNGKey(seed), salt)
-
-
-def _stack_keys(seed: int, names: Sequence[str]) -> jax.Array:
-    return jnp.stack([shape_key(seed, n) for n in names])
 
 
 def _concat(trees: Sequence) -> dict:
@@ -175,11 +144,11 @@ class ShapeLibrary:
 
         began = time.perf_counter()
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
-        sdf_params, sdf_metrics = _fit_shape_sdfs(records, config, seed,
+        sdf_params, sdf_metrics = fit_shape_sdfs(records, config, seed,
                                                   ckpt and ckpt / "sdf", progress, sample_cache,
                                                   mesh)
         seconds_sdf = time.perf_counter() - began
-        warp_params, warp_metrics = _fit_template_warps(
+        warp_params, warp_metrics = fit_template_warps(
             records[0], records[1:], _take(sdf_params, slice(1, None)), config, seed,
             ckpt and ckpt / "warp", progress, sample_cache, mesh)
         seconds_warps = time.perf_counter() - began - seconds_sdf
@@ -220,10 +189,10 @@ class ShapeLibrary:
             records.append(record)
         _unique_names(records, taken=self.names)
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
-        sdf_params, sdf_metrics = _fit_shape_sdfs(records, self.config, self.seed,
+        sdf_params, sdf_metrics = fit_shape_sdfs(records, self.config, self.seed,
                                                   ckpt and ckpt / "sdf", progress, sample_cache,
                                                   mesh)
-        warp_params, warp_metrics = _fit_template_warps(
+        warp_params, warp_metrics = fit_template_warps(
             self.records[0], records, sdf_params, self.config, self.seed,
             ckpt and ckpt / "warp", progress, sample_cache, mesh)
         self.records.extend(records)
@@ -281,24 +250,8 @@ class ShapeLibrary:
                      mesh: Mesh | None = None) -> list["PluggedShape"]:
         """Fits W_a0 for every record in one vmapped run (each from its own samples near
         its surface, to the template's SDF), sharded over `mesh` (as in build)."""
-        near = [near_surface(s.points, s.sdf, self.config.warp_band)
-                for s in _fit_samples(records, self.config.samples, sample_cache, mesh)]
-        size = max(len(points) for points, _ in near)
-        points = np.zeros((len(near), size, 3), np.float32)
-        sdf = np.zeros((len(near), size), np.float32)
-        for k, (p, d) in enumerate(near):
-            points[k, :len(p)], sdf[k, :len(d)] = p, d
-        # Each scan's surface and the template's: for L_cov and the CPD start.
-        surfaces = _surface_pair(records, [self.records[0]] * len(records), self.config)
-        result = fit_warps(points, sdf, _take(self.sdf_params, np.zeros(len(records), int)),
-                           self.config.sdf.model,
-                           _stack_keys(self.seed, [r.name for r in records]), self.config.warp,
-                           source_counts=np.array([len(p) for p, _ in near], np.int32),
-                           **_coverage(surfaces, self.config),
-                           start_fields=_start_fields(records, [self.records[0]] * len(records),
-                                                      surfaces, self.config),
-                           checkpoint_dir=checkpoint_dir, progress=progress, mesh=mesh,
-                           names=[f"{r.name}->{self.names[0]}" for r in records])
+        result = fit_plug_warps(records, self.records[0], self.sdf_params, self.config,
+                                self.seed, checkpoint_dir, progress, sample_cache, mesh)
         seconds = time.perf_counter() - began
         return [PluggedShape(library=self, record=record,
                              warp_params=_take(result.params, slice(k, k + 1)),
@@ -460,7 +413,7 @@ class ShapeLibrary:
                 face_parts=None if parts is None else np.asarray(parts, np.int32),
                 part_names=tuple(entry["part_names"]) if entry.get("part_names") else None))
         num = len(records)
-        keys = _stack_keys(0, [r.name for r in records])  # only shapes matter here
+        keys = stack_keys(0, [r.name for r in records])  # only shapes matter here
         abstract = {"sdf": init_sdf_params(config.sdf, keys),
                     "warp": init_warp_params(config.warp.model, keys)}
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract)
@@ -541,111 +494,3 @@ def _jitted_template_map(warp_model, sdf_model, refine_config):
         from_template = make_template_warp(warp_model, sdf_model, refine_config)
         _JIT_CACHE[key] = jax.jit(jax.vmap(from_template, in_axes=(0, 0, 0, None)))
     return _JIT_CACHE[key]
-
-
-def _fit_samples(records: Sequence[ShapeRecord], config: SDFSampleConfig,
-                 sample_cache: Path | str | None, mesh: Mesh | None) -> list:
-    """The GT SDF samples of every record. For a fit over several processes, each first
-    computes its share (`distributed.partition`) into the sample cache, which they share
-    (one machine, or a shared filesystem), so the slow host-side work (sign computation,
-    ray casts) is split; then every process reads them all back (cache hits)."""
-    if mesh is not None and loop.spans_processes(mesh) and config.use_cache:
-        share = distributed.partition(records)
-        distributed.log(f"GT samples of {len(share)} of {len(records)} shapes: "
-                        + ", ".join(r.name for r in share))
-        for record in share:
-            training_samples(record.mesh_unit, config, cache_dir=sample_cache)
-        distributed.barrier(f"library/samples/{content_key([r.name for r in records])}")
-    return [training_samples(r.mesh_unit, config, cache_dir=sample_cache) for r in records]
-
-
-def _fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed: int,
-                    checkpoint_dir: Path | None, progress: bool,
-                    sample_cache: Path | str | None = None,
-                    mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
-    """Fits the SDFs of `records` in one vmapped run. Returns stacked params, metrics
-    (per shape: the fit's final loss, and its share of the fit's and the GT samples'
-    seconds)."""
-    began = time.perf_counter()
-    samples = _fit_samples(records, config.samples, sample_cache, mesh)
-    seconds_samples = time.perf_counter() - began
-    data = stack_samples([s.points for s in samples], [s.sdf for s in samples])
-    result = fit_sdfs(data, _stack_keys(seed, [r.name for r in records]), config.sdf,
-                      checkpoint_dir=checkpoint_dir, progress=progress,
-                      names=[r.name for r in records], mesh=mesh)
-    metrics = [{"sdf_final_loss": float(result.losses[k, -1]),
-                "sdf_seconds": result.seconds / len(records),
-                "samples_seconds": seconds_samples / len(records)}
-               for k in range(len(records))]
-    return result.params, metrics
-
-
-def _fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], target_params,
-                        config: LibraryConfig, seed: int, checkpoint_dir: Path | None,
-                        progress: bool, sample_cache: Path | str | None = None,
-                        mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
-    """Fits W_0j for every target in one vmapped run. Returns stacked params, metrics."""
-    samples = training_samples(template.mesh_unit, config.samples, cache_dir=sample_cache)
-    points, sdf = near_surface(samples.points, samples.sdf, config.warp_band)
-    names = [r.name for r in targets]
-    surfaces = _surface_pair(template, targets, config)
-    result = fit_warps(points, sdf, target_params, config.sdf.model,
-                       _stack_keys(seed, [f"{template.name}->{n}" for n in names]),
-                       config.warp, **_coverage(surfaces, config),
-                       start_fields=_start_fields(template, targets, surfaces, config),
-                       checkpoint_dir=checkpoint_dir, progress=progress, names=names,
-                       mesh=mesh)
-    metrics = [dict({f"warp_final_{term}": float(result.losses[k, -1, i])
-                     for i, term in enumerate(LOSS_TERMS)},
-                    warp_seconds=result.seconds / len(targets)) for k in range(len(targets))]
-    return result.params, metrics
-
-
-def _extents(record: ShapeRecord) -> np.ndarray:
-    """Bounding-box extents [3] of a shape in its unit cube (the largest is 1)."""
-    return np.asarray(record.mesh_unit.extents, np.float64)
-
-
-def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
-    """Points [Ns, 3] on a shape's unit-cube surface, for L_cov; [Ns, 6] with their
-    outward normals (oriented by the ground-truth SDF; zero on a single sheet) when L_cov
-    pairs by normals."""
-    if not config.warp.coverage_normals:
-        return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
-                              orient=False)[0]
-    return np.concatenate(sample_surface(record.mesh_unit, config.warp_surface_points,
-                                         seed=0, orient=True,
-                                         sheet_wall=config.warp_sheet_wall), axis=1)
-
-
-def _surface_pair(sources: ShapeRecord | Sequence[ShapeRecord],
-                  targets: Sequence[ShapeRecord], config: LibraryConfig) -> dict:
-    """Unit-cube surface points of warps' sources (one shared source, or a sequence of
-    one per target) and targets: {"source_surface": [Ns, w] or [K, Ns, w], "target_surface": [K, Nt, w]}
-    (`_surface`), for L_cov and the CPD start; {} when the warps use neither."""
-    if config.warp.coverage_weight <= 0 and not config.warp.model.start_centres:
-        return {}
-    cached = {}  # a shape appears many times as a plug's target: sample it once
-    surface = lambda r: cached.setdefault(id(r), _surface(r, config))  # noqa: E731
-    shared = isinstance(sources, ShapeRecord)
-    return {"source_surface": (surface(sources) if shared
-                               else np.stack([surface(r) for r in sources])),
-            "target_surface": np.stack([surface(r) for r in targets])}
-
-
-def _coverage(surfaces: dict, config: LibraryConfig) -> dict:
-    """fit_warps' surface keywords for L_cov: `surfaces` when the warps use it, else {}."""
-    return surfaces if config.warp.coverage_weight > 0 else {}
-
-
-def _start_fields(sources: ShapeRecord | Sequence[ShapeRecord],
-                  targets: Sequence[ShapeRecord], surfaces: dict,
-                  config: LibraryConfig) -> dict:
-    """fit_warps' start_fields for warps sources -> targets (`warp_start_fields`;
-    sources as in `_surface_pair`): the bbox scaling, and CPD of the surfaces in
-    `surfaces` when the model has centres."""
-    source_extents = (_extents(sources) if isinstance(sources, ShapeRecord)
-                      else np.stack([_extents(r) for r in sources]))
-    return warp_start_fields(surfaces.get("source_surface"), surfaces.get("target_surface"),
-                             source_extents,
-                             np.stack([_extents(r) for r in targets]), config.warp)

@@ -51,7 +51,7 @@ from shapegen_jax.correspondence.metrics import (REFERENCE_SIZE, PairResult, bbo
                                                  pair_ground_truth, part_correct,
                                                  per_keypoint, point_errors, summarize)
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.library.library import LibraryConfig
+from shapegen_jax.library import LibraryConfig
 from shapegen_jax.runs import train_library
 from shapegen_jax.runs.correspondence_real import RealConfig, evaluate_real
 from shapegen_jax.runs.workspace import Workspace, save_config

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from shapegen_jax.errors import ConfigError
-from shapegen_jax.library.library import LibraryConfig, ShapeLibrary
+from shapegen_jax.library import LibraryConfig, ShapeLibrary
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.shapes.samplers import sample_surface
 from shapegen_jax.training.loop import global_shapes_mesh
