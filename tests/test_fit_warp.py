@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from shapegen_jax.errors import CheckpointError, ConfigError
 from shapegen_jax.models.sdf import SDFModelConfig
