@@ -373,7 +373,8 @@ def test_cpd_start_moves_the_source_onto_the_target_and_the_untrained_warp_is_it
 
 def test_fit_rejects_start_fields_of_the_wrong_shape():
     points, sdf, counts = _sources([300])
-    with pytest.raises(ConfigError, match=r"start_fields\['centres'\] must have shape \(1, 120, 3\)"):
+    message = r"start_fields\['centres'\] must have shape \(1, 120, 3\)"
+    with pytest.raises(ConfigError, match=message):
         fit_warps(points, sdf, _targets(1), TINY_SDF, shape_keys(4, 1), CPD_START,
                   source_counts=counts, start_fields={"scale": np.ones((1, 3))},
                   progress=False)

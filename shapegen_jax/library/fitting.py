@@ -62,7 +62,7 @@ def _take(tree, index):
 
 
 def fit_samples(records: Sequence[ShapeRecord], config: SDFSampleConfig,
-                 sample_cache: Path | str | None, mesh: Mesh | None) -> list:
+                sample_cache: Path | str | None, mesh: Mesh | None) -> list:
     """The GT SDF samples of every record. For a fit over several processes, each first
     computes its share (`distributed.partition`) into the sample cache, which they share
     (one machine, or a shared filesystem), so the slow host-side work (sign computation,
@@ -78,9 +78,9 @@ def fit_samples(records: Sequence[ShapeRecord], config: SDFSampleConfig,
 
 
 def fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed: int,
-                    checkpoint_dir: Path | None, progress: bool,
-                    sample_cache: Path | str | None = None,
-                    mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
+                   checkpoint_dir: Path | None, progress: bool,
+                   sample_cache: Path | str | None = None,
+                   mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
     """Fits the SDFs of `records` in one vmapped run. Returns stacked params, metrics
     (per shape: the fit's final loss, and its share of the fit's and the GT samples'
     seconds)."""
@@ -99,9 +99,9 @@ def fit_shape_sdfs(records: Sequence[ShapeRecord], config: LibraryConfig, seed: 
 
 
 def fit_template_warps(template: ShapeRecord, targets: Sequence[ShapeRecord], target_params,
-                        config: LibraryConfig, seed: int, checkpoint_dir: Path | None,
-                        progress: bool, sample_cache: Path | str | None = None,
-                        mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
+                       config: LibraryConfig, seed: int, checkpoint_dir: Path | None,
+                       progress: bool, sample_cache: Path | str | None = None,
+                       mesh: Mesh | None = None) -> tuple[dict, list[dict]]:
     """Fits W_0j for every target in one vmapped run. Returns stacked params, metrics."""
     samples = training_samples(template.mesh_unit, config.samples, cache_dir=sample_cache)
     points, sdf = near_surface(samples.points, samples.sdf, config.warp_band)
@@ -151,7 +151,8 @@ def _extents(record: ShapeRecord) -> np.ndarray:
 
 
 def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
-    """Points [Ns, 3] on a shape's unit-cube surface, for L_cov; [Ns, 6] with their
+    """Points [Ns, 3] on a shape's unit-cube surface, for L_cov and the CPD start;
+    [Ns, 6] with their
     outward normals (oriented by the ground-truth SDF; zero on a single sheet) when L_cov
     pairs by normals."""
     if not config.warp.coverage_normals:
@@ -164,9 +165,10 @@ def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
 
 def _surface_pair(sources: ShapeRecord | Sequence[ShapeRecord],
                   targets: Sequence[ShapeRecord], config: LibraryConfig) -> dict:
-    """Unit-cube surface points of warps' sources (one shared source, or a sequence of
-    one per target) and targets: {"source_surface": [Ns, w] or [K, Ns, w], "target_surface": [K, Nt, w]}
-    (`_surface`), for L_cov and the CPD start; {} when the warps use neither."""
+    """Unit-cube surface points (`_surface`) of warps' sources (one shared source, or a
+    sequence of one per target) and targets: {"source_surface": [Ns, w] or [K, Ns, w],
+    "target_surface": [K, Nt, w]}, for L_cov and the CPD start; {} when the warps use
+    neither."""
     if config.warp.coverage_weight <= 0 and not config.warp.model.start_centres:
         return {}
     cached = {}  # a shape appears many times as a plug's target: sample it once

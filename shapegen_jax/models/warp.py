@@ -36,9 +36,9 @@ Choices the paper leaves open, and what this module does:
     Gaussian RBF field v(y) = sum_m exp(-|y - c_m|^2 / (2 w^2)) W_m moves the point
     further: `fit_warp.py` fits it by non-rigid CPD of the scaled source surface onto the
     target's (geometry/cpd.py), so the warp starts from a coarse global correspondence
-    (a kettle's spout moved out and up onto the other's) and the LSTM only refines it.
-    Centres, weights and width live in the same fixed collection; zero weights (the
-    init) are no motion.
+    and the LSTM refines it. Centres, weights and width live in the same fixed
+    collection; zero weights (the init) are no motion. Measured on the real kettles,
+    where CPD alone transfers the spout better than the warps: no gain (README).
 
 Usage:
     model = make_warp_model(WarpModelConfig())
