@@ -16,7 +16,9 @@ from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
 from shapegen_jax.runs import table_main, table_realism
-from shapegen_jax.runs.policy_setup import recorded_config, task_data, trained_policies
+from shapegen_jax.runs.policy_setup import (QUICK_POLICY, PolicyDataConfig, policy_folder,
+                                            recorded_config, setting_suffix, task_data,
+                                            trained_policies)
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import PolicyFitConfig
 from shapegen_jax.utils.config_flags import to_dict
@@ -218,6 +220,29 @@ def test_policy_tables_quick(workspace):
     for policy in ("source", "shapegen"):
         assert [p["total"] for p in rows[policy]["per_position"]] == [2]
         assert rows[policy]["repeatable_positions"] in (0, 1)
+
+
+def test_policies_of_another_setting_get_their_own_folder(tmp_path):
+    """The tables' own setting keeps the plain folder (--quick: the quick setting), any
+    other fit or observation gets a folder keyed by what it changes."""
+    workspace = Workspace(root=str(tmp_path))
+    default = PolicyDataConfig()
+    plain = policy_folder(workspace, "table_main", "hang_mug", "shapegen", 0, default)
+    assert plain == tmp_path / "policies" / "table_main" / "hang_mug" / "shapegen" / "seed_0"
+    idle = dataclasses.replace(default, fit=dataclasses.replace(default.fit,
+                                                                idle_tolerance=1e-5))
+    local = dataclasses.replace(default, observation=dataclasses.replace(
+        default.observation, local_points=64))
+    suffixes = {setting_suffix(c) for c in (idle, local)}
+    assert len(suffixes) == 2 and all(x.startswith("@") for x in suffixes)
+    assert setting_suffix(dataclasses.replace(default, fit=dataclasses.replace(
+        default.fit, idle_tolerance=1e-5))) == setting_suffix(idle)  # a key, not a count
+    assert policy_folder(workspace, "table_main", "hang_mug", "shapegen", 0, idle).parent.name \
+        == "shapegen" + setting_suffix(idle)
+    quick = quick_config(default, {k.removeprefix("policy."): v
+                                   for k, v in QUICK_POLICY.items()})
+    assert setting_suffix(quick, quick=True) == ""
+    assert setting_suffix(quick) != "" and setting_suffix(default, quick=True) != ""
 
 
 def test_a_policy_record_without_a_newer_field_reads_as_its_default():

@@ -18,8 +18,11 @@ Resuming. A zarr is remade when its recorded settings differ. A policy folder is
 reused when its policy.json records this fit config, these zarrs and their content
 (data_key; fields the record lacks count as their defaults); otherwise the task's
 population is trained again (from its orbax checkpoint if one of the same run exists).
-The folder is per table, task, policy and seed, not per fit: a run with another fit in
-the same workspace replaces it. A rollout cell's entry is cached beside
+The folder is per table, task, policy and seed, and per setting: policies trained with
+the tables' own fit, observation and inference steps live in <policy>/seed_<s>, those
+trained with any other in <policy>@<key>/seed_<s> (`setting_suffix`), so a scratch run
+with another fit in the same workspace leaves the tables' policies alone. A rollout
+cell's entry is cached beside
 the results, keyed by the policy's record and the cell, so an interrupted table
 resumes at the first cell not yet judged.
 """
@@ -47,7 +50,7 @@ from shapegen_jax.policy.dataset import (ObservationConfig, load_episodes, read_
 from shapegen_jax.policy.population import Member, train_population
 from shapegen_jax.policy.store import load_policy, policy_record, save_policy
 from shapegen_jax.runs import generate, inputs
-from shapegen_jax.runs.workspace import Workspace
+from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import PolicyFitConfig
 from shapegen_jax.utils.cache import code_digest, content_key
 from shapegen_jax.utils.config_flags import from_dict, save_json, to_dict
@@ -178,9 +181,45 @@ def generated_zarrs(config: PolicyDataConfig, workspace: Workspace, demos: Seque
     return generated
 
 
-def policy_folder(workspace: Workspace, table: str, task: str, policy: str, seed: int) -> Path:
+def _changed(value: dict, reference: dict) -> dict:
+    """The entries of `value` that differ from `reference`'s, nested dicts compared
+    entry by entry (so a field added later with its default changes nothing)."""
+    out = {}
+    for name, item in value.items():
+        other = reference.get(name)
+        if isinstance(item, dict) and isinstance(other, dict):
+            item = _changed(item, other)
+            if item:
+                out[name] = item
+        elif item != other:
+            out[name] = item
+    return out
+
+
+def setting_suffix(config: PolicyDataConfig, quick: bool = False) -> str:
+    """"" for the tables' own fit, observation and inference steps (PolicyDataConfig's
+    defaults, with QUICK_POLICY under --quick), else "@" and a key of the fields that
+    differ from them."""
+    default = PolicyDataConfig()
+    if quick:
+        default = quick_config(default, {k.removeprefix("policy."): v
+                                         for k, v in QUICK_POLICY.items()})
+    changed = _changed(
+        json.loads(json.dumps({"fit": to_dict(config.fit),
+                               "observation": to_dict(config.observation),
+                               "inference_steps": config.inference_steps})),
+        json.loads(json.dumps({"fit": to_dict(default.fit),
+                               "observation": to_dict(default.observation),
+                               "inference_steps": default.inference_steps})))
+    return "@" + content_key(json.dumps(changed, sort_keys=True), length=10) if changed else ""
+
+
+def policy_folder(workspace: Workspace, table: str, task: str, policy: str, seed: int,
+                  config: PolicyDataConfig) -> Path:
+    """Where `table` keeps `policy`'s seed `seed` for `task`, trained as `config` says
+    (module docstring: one folder per setting)."""
     return Path(workspace.root, "policies", *(("quick",) if workspace.quick else ()), table,
-                task, policy, f"seed_{seed}")
+                task, policy + setting_suffix(config, workspace.quick), f"seed_{seed}")
 
 
 def data_key(zarrs: Sequence[Path]) -> str:
@@ -228,7 +267,7 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
     """Every (policy, seed) of `policies` for data.task, trained as one population
     unless all are current (module docstring). Returns ({(policy, seed): folder},
     seconds of training, 0 when reused)."""
-    folders = {(name, seed): policy_folder(workspace, table, data.task, name, seed)
+    folders = {(name, seed): policy_folder(workspace, table, data.task, name, seed, config)
                for name in policies for seed in config.seeds}
     keys_of = {name: data_key(data.zarrs[name]) for name in policies}
     if all(_current(folders[(name, seed)], config, data.zarrs[name], keys_of[name])
