@@ -145,8 +145,8 @@ class ShapeLibrary:
         began = time.perf_counter()
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
         sdf_params, sdf_metrics = fit_shape_sdfs(records, config, seed,
-                                                  ckpt and ckpt / "sdf", progress, sample_cache,
-                                                  mesh)
+                                                 ckpt and ckpt / "sdf", progress, sample_cache,
+                                                 mesh)
         seconds_sdf = time.perf_counter() - began
         warp_params, warp_metrics = fit_template_warps(
             records[0], records[1:], _take(sdf_params, slice(1, None)), config, seed,
@@ -190,8 +190,8 @@ class ShapeLibrary:
         _unique_names(records, taken=self.names)
         ckpt = Path(checkpoint_dir) if checkpoint_dir else None
         sdf_params, sdf_metrics = fit_shape_sdfs(records, self.config, self.seed,
-                                                  ckpt and ckpt / "sdf", progress, sample_cache,
-                                                  mesh)
+                                                 ckpt and ckpt / "sdf", progress, sample_cache,
+                                                 mesh)
         warp_params, warp_metrics = fit_template_warps(
             self.records[0], records, sdf_params, self.config, self.seed,
             ckpt and ckpt / "warp", progress, sample_cache, mesh)
