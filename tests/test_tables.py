@@ -16,9 +16,9 @@ from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
 from shapegen_jax.runs import table_main, table_realism
-from shapegen_jax.runs.policy_setup import (QUICK_POLICY, PolicyDataConfig, policy_folder,
-                                            recorded_config, setting_suffix, task_data,
-                                            trained_policies)
+from shapegen_jax.runs.policy_setup import (PolicyDataConfig, policy_folder,
+                                            quick_policy_config, recorded_config,
+                                            setting_suffix, task_data, trained_policies)
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import PolicyFitConfig
 from shapegen_jax.utils.config_flags import to_dict
@@ -239,8 +239,7 @@ def test_policies_of_another_setting_get_their_own_folder(tmp_path):
         default.fit, idle_tolerance=1e-5))) == setting_suffix(idle)  # a key, not a count
     assert policy_folder(workspace, "table_main", "hang_mug", "shapegen", 0, idle).parent.name \
         == "shapegen" + setting_suffix(idle)
-    quick = quick_config(default, {k.removeprefix("policy."): v
-                                   for k, v in QUICK_POLICY.items()})
+    quick = quick_policy_config()
     assert setting_suffix(quick, quick=True) == ""
     assert setting_suffix(quick) != "" and setting_suffix(default, quick=True) != ""
 

@@ -196,21 +196,25 @@ def _changed(value: dict, reference: dict) -> dict:
     return out
 
 
+def quick_policy_config() -> PolicyDataConfig:
+    """PolicyDataConfig as --quick sets it (QUICK_POLICY, relative to the tables' config)."""
+    return quick_config(PolicyDataConfig(), {k.removeprefix("policy."): v
+                                             for k, v in QUICK_POLICY.items()})
+
+
+def _setting(config: PolicyDataConfig) -> dict:
+    """What names a policy's setting, as its JSON record reads back (tuples as lists)."""
+    return json.loads(json.dumps({"fit": to_dict(config.fit),
+                                  "observation": to_dict(config.observation),
+                                  "inference_steps": config.inference_steps}))
+
+
 def setting_suffix(config: PolicyDataConfig, quick: bool = False) -> str:
     """"" for the tables' own fit, observation and inference steps (PolicyDataConfig's
-    defaults, with QUICK_POLICY under --quick), else "@" and a key of the fields that
-    differ from them."""
-    default = PolicyDataConfig()
-    if quick:
-        default = quick_config(default, {k.removeprefix("policy."): v
-                                         for k, v in QUICK_POLICY.items()})
-    changed = _changed(
-        json.loads(json.dumps({"fit": to_dict(config.fit),
-                               "observation": to_dict(config.observation),
-                               "inference_steps": config.inference_steps})),
-        json.loads(json.dumps({"fit": to_dict(default.fit),
-                               "observation": to_dict(default.observation),
-                               "inference_steps": default.inference_steps})))
+    defaults, `quick_policy_config` under --quick), else "@" and a key of the fields
+    that differ from them."""
+    default = quick_policy_config() if quick else PolicyDataConfig()
+    changed = _changed(_setting(config), _setting(default))
     return "@" + content_key(json.dumps(changed, sort_keys=True), length=10) if changed else ""
 
 
