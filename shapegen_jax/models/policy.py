@@ -32,6 +32,8 @@ import math
 import flax.linen as nn
 import jax.numpy as jnp
 
+from shapegen_jax.errors import ConfigError
+
 
 @dataclasses.dataclass(frozen=True)
 class PolicyModelConfig:
@@ -45,7 +47,18 @@ class PolicyModelConfig:
     encoder: str = "tokens"  # tokens (ManiFlow: a token per point) | maxpool (DP3: one per frame).
     point_frequencies: int = 0  # sinusoidal features of each coordinate, wavelengths 1 m / 2^k, k < this (0: DP3's raw xyz).
     action_dim: int = 10  # A: the zarr's pose rows.
+    prediction: str = "velocity"  # what the last layer outputs: velocity (ManiFlow: v = x1 - x0) | sample (x1, turned into v = (x1 - x_t) / (1 - t)).
 
+    def __post_init__(self):
+        if self.prediction not in PREDICTIONS:
+            raise ConfigError(f"prediction: unknown '{self.prediction}'; known: "
+                              + ", ".join(PREDICTIONS))
+
+
+PREDICTIONS = ("velocity", "sample")
+# t is never above this where a sample prediction is turned into a velocity (training
+# draws t <= 0.999, Euler steps t <= 1 - 1 / steps).
+MAX_T = 0.999
 
 PAPER_SIZE = {"width": 768, "depth": 12, "heads": 8}  # ManiFlow's released size.
 
@@ -142,7 +155,14 @@ class DiTXBlock(nn.Module):
 
 
 class FlowPolicy(nn.Module):
-    """The velocity field v(x_t, t, dt | observation) of a flow policy."""
+    """The velocity field v(x_t, t, dt | observation) of a flow policy.
+
+    With config.prediction "sample" the network outputs its estimate of the clean chunk
+    x1 and returns the velocity that reaches it, (x1 - x_t) / (1 - t). Why: measured on
+    one hang_mug demo, the velocity parameterisation fits the chunks no closer than
+    6-7 mm at the eighth executed row, however long it trains (10000 steps), while the
+    same network predicting x1 fits them to about 4 mm (README, "Policies"): at small t
+    a velocity network must reproduce its own input noise, x1 - x0 = x1 - x_t."""
 
     config: PolicyModelConfig
 
@@ -162,4 +182,7 @@ class FlowPolicy(nn.Module):
         shift, scale = jnp.split(
             nn.Dense(2 * cfg.width, kernel_init=nn.initializers.zeros)(nn.silu(c)), 2, -1)
         x = _modulate(nn.LayerNorm(use_scale=False, use_bias=False)(x), shift, scale)
-        return nn.Dense(cfg.action_dim, kernel_init=nn.initializers.zeros)(x)
+        out = nn.Dense(cfg.action_dim, kernel_init=nn.initializers.zeros)(x)
+        if cfg.prediction == "sample":
+            return (out - actions) / (1.0 - jnp.minimum(t, MAX_T))
+        return out

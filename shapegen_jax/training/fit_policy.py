@@ -182,7 +182,13 @@ def policy_objective(config: PolicyFitConfig, num_points: int, state_dim: int) -
         x1, x0, t, dt = batch["actions"], batch["noise"], batch["t"], batch["dt"]
         x_t = (1.0 - t)[:, None, None] * x0 + t[:, None, None] * x1
         pred = apply_batch(model, params["online"], x_t, t, dt, batch["points"], batch["state"])
-        flow = jnp.mean((pred[:F] - (x1 - x0)[:F]) ** 2) if F else jnp.zeros([])
+        # A sample-predicting network's loss is measured on the chunk it predicts:
+        # x1_hat - x1 = (1 - t) (v_hat - v), so each row's velocity error is weighted by
+        # (1 - t)^2 (unweighted, the rows near t = 1 would dominate by up to 1e6).
+        weight = ((1.0 - t) ** 2 if config.model.prediction == "sample"
+                  else jnp.ones_like(t))[:, None, None]
+        flow = (jnp.mean(weight[:F] * (pred[:F] - (x1 - x0)[:F]) ** 2) if F
+                else jnp.zeros([]))
         if B - F:
             # The teacher runs on the consistency rows only.
             c = slice(F, B)
@@ -192,7 +198,7 @@ def policy_objective(config: PolicyFitConfig, num_points: int, state_dim: int) -
                                   dt[c], batch["points"][c], batch["state"][c])
             target = (x_tn + (1.0 - t_n)[:, None, None] * teacher - x_t[c]) \
                 / (1.0 - t[c])[:, None, None]
-            consistency = jnp.mean((pred[c] - jax.lax.stop_gradient(target)) ** 2)
+            consistency = jnp.mean(weight[c] * (pred[c] - jax.lax.stop_gradient(target)) ** 2)
         else:
             consistency = jnp.zeros([])
         return flow + consistency, jnp.stack([flow, consistency])
