@@ -157,6 +157,31 @@ def test_fresh_policy_predicts_zero_velocity():
     assert jax.jit(pooled.apply)(pooled_params, *args).shape == (4, 10)
 
 
+def test_sample_prediction_is_the_velocity_that_reaches_it():
+    """model.prediction "sample": the zero-initialised last layer predicts x1 = 0, so the
+    velocity is (0 - x_t) / (1 - t), and one Euler step of it from t lands on x1; the
+    objective weights its rows by (1 - t)^2, so its flow loss is the chunk's error."""
+    model = FlowPolicy(dataclasses.replace(TINY_MODEL, prediction="sample"))
+    x_t = jnp.linspace(-1.0, 1.0, 40).reshape(4, 10)
+    args = (x_t, jnp.array(0.3), jnp.array(0.0), jnp.ones((2, 16, 3)), jnp.ones((2, 10)))
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), *args)
+    velocity = jax.jit(model.apply)(params, *args)
+    np.testing.assert_allclose(velocity, -x_t / 0.7, rtol=1e-6)
+    np.testing.assert_allclose(x_t + 0.7 * velocity, 0.0, atol=1e-6)
+    fit = dataclasses.replace(TINY_FIT, consistency_fraction=0.0,
+                              model=dataclasses.replace(TINY_MODEL, prediction="sample"))
+    objective = policy_objective(fit, 16, 10)
+    data = stack_population([tiny_data(0)])
+    row = {name: value[0] for name, value in data.items()}
+    batch = jax.jit(objective.sample)(row, jax.random.PRNGKey(0), 0)
+    fresh = objective.init(jax.random.PRNGKey(1))
+    total, terms = objective.loss(fresh, batch, 0)
+    # Fresh, it predicts x1 = 0: the loss is the mean square of the chunks.
+    np.testing.assert_allclose(total, jnp.mean(batch["actions"] ** 2), rtol=1e-5)
+    with pytest.raises(ConfigError, match="prediction: unknown 'noise'"):
+        PolicyModelConfig(prediction="noise")
+
+
 def test_point_features_tell_distance_where_dp3s_first_layer_cannot():
     """DP3's Dense + LayerNorm with a zero bias is blind to a point's distance along its
     ray from the origin; the sinusoidal features are not, and keep xyz first."""
