@@ -35,6 +35,12 @@ import jax.numpy as jnp
 from shapegen_jax.errors import ConfigError
 
 
+PREDICTIONS = ("velocity", "sample")
+# t is never above this where a sample prediction is turned into a velocity (training
+# draws t <= 0.999, Euler steps t <= 1 - 1 / steps).
+MAX_T = 0.999
+
+
 @dataclasses.dataclass(frozen=True)
 class PolicyModelConfig:
     """The policy network's shape."""
@@ -54,11 +60,6 @@ class PolicyModelConfig:
             raise ConfigError(f"prediction: unknown '{self.prediction}'; known: "
                               + ", ".join(PREDICTIONS))
 
-
-PREDICTIONS = ("velocity", "sample")
-# t is never above this where a sample prediction is turned into a velocity (training
-# draws t <= 0.999, Euler steps t <= 1 - 1 / steps).
-MAX_T = 0.999
 
 PAPER_SIZE = {"width": 768, "depth": 12, "heads": 8}  # ManiFlow's released size.
 
