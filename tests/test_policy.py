@@ -175,7 +175,7 @@ def test_sample_prediction_is_the_velocity_that_reaches_it():
     row = {name: value[0] for name, value in data.items()}
     batch = jax.jit(objective.sample)(row, jax.random.PRNGKey(0), 0)
     fresh = objective.init(jax.random.PRNGKey(1))
-    total, terms = objective.loss(fresh, batch, 0)
+    total, _ = objective.loss(fresh, batch, 0)
     # Fresh, it predicts x1 = 0: the loss is the mean square of the chunks.
     np.testing.assert_allclose(total, jnp.mean(batch["actions"] ** 2), rtol=1e-5)
     with pytest.raises(ConfigError, match="prediction: unknown 'noise'"):
