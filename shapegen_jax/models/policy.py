@@ -160,10 +160,11 @@ class FlowPolicy(nn.Module):
 
     With config.prediction "sample" the network outputs its estimate of the clean chunk
     x1 and returns the velocity that reaches it, (x1 - x_t) / (1 - t). Why: measured on
-    one hang_mug demo, the velocity parameterisation fits the chunks no closer than
-    6-7 mm at the eighth executed row, however long it trains (10000 steps), while the
-    same network predicting x1 fits them to about 4 mm (README, "Policies"): at small t
-    a velocity network must reproduce its own input noise, x1 - x0 = x1 - x_t."""
+    one 100-frame hang_mug demo (relative rows), the velocity parameterisation fits its
+    chunks no closer than 6-7 mm at the eighth executed row, however long it trains
+    (10000 steps), while the same network predicting x1 fits them to about 4 mm
+    (README, "Policies"): at small t a velocity network must reproduce its own input
+    noise, x1 - x0 = x1 - x_t."""
 
     config: PolicyModelConfig
 
