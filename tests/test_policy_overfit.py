@@ -30,7 +30,7 @@ def test_policy_overfit_on_one_demo_reproduces_it_closed_loop(tmp_path):
     hangs and releases the mug as the demo does (replay's verdict: a success), along the
     demo's path. Measured with this setting: seeds 0, 1 and 2 all succeed; the default
     velocity network in absolute rows 1 of 2 seeds; in relative rows no setting tried
-    (README, "Policies")."""
+    succeeded (README, "Policies")."""
     workspace = Workspace(str(tmp_path))
     config = make_demo.MakeDemoConfig(task="hang_mug", width=106, height=60)
     demo_path = make_demo.run(config, workspace, progress=False)["demos"][0]

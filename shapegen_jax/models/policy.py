@@ -36,8 +36,10 @@ from shapegen_jax.errors import ConfigError
 
 
 PREDICTIONS = ("velocity", "sample")
-# t is never above this where a sample prediction is turned into a velocity (training
-# draws t <= 0.999, Euler steps t <= 1 - 1 / steps).
+# Where a sample prediction is turned into a velocity, 1 - t is kept at or above
+# 1 - MAX_T: the flow rows draw t <= 0.999 and Euler steps t <= 1 - 1 / steps, but the
+# consistency teacher runs at t + dt up to 1 (where its velocity is multiplied by
+# 1 - (t + dt), so the bound only keeps it finite).
 MAX_T = 0.999
 
 
