@@ -111,6 +111,19 @@ def test_coverage_with_normals_skips_the_wall_behind():
                                                           target_normals)), 0.1, rtol=1e-5)
 
 
+def test_coverage_with_part_classes_pairs_within_a_part():
+    # A spout point (class 1) whose nearest warped source point is the body's (class 0,
+    # 0.1 away); the source's spout point is 0.3 away, and it is the one paired.
+    target = jnp.asarray([[1.0, 0.0, 0.0]])
+    warped = jnp.asarray([[1.1, 0.0, 0.0], [1.3, 0.0, 0.0]])
+    one_hot = jnp.eye(3)
+    body_spout, spout, body = one_hot[:2], one_hot[1:2], one_hot[:1]
+    np.testing.assert_allclose(float(losses.coverage_loss(warped, target, body_spout,
+                                                          spout)), 0.3, rtol=1e-5)
+    np.testing.assert_allclose(float(losses.coverage_loss(warped, target, body_spout,
+                                                          body)), 0.1, rtol=1e-5)
+
+
 def test_regularisation_schedules():
     weights = [losses.regularisation_weights(s, 1000, 0.01, 0.005, 0.05)
                for s in (0, 25, 45, 50, 999)]
@@ -201,6 +214,14 @@ def test_vmapped_fit_with_coverage_equals_looped_fits():
                   dataclasses.replace(config, coverage_normals=True), source_counts=counts,
                   source_surface=source_surface, target_surface=target_surface,
                   progress=False)
+    # So does pairing by part classes, and only one of the two pairings at a time.
+    with pytest.raises(ConfigError, match=r"N, 6\] \(points and one-hot part classes\)"):
+        fit_warps(points, sdf, targets, TINY_SDF, keys,
+                  dataclasses.replace(config, coverage_parts=True), source_counts=counts,
+                  source_surface=source_surface, target_surface=target_surface,
+                  progress=False)
+    with pytest.raises(ConfigError, match="coverage_normals and coverage_parts"):
+        dataclasses.replace(config, coverage_normals=True, coverage_parts=True)
 
 
 def test_fit_resumes_after_interruption(tmp_path, monkeypatch):

@@ -12,7 +12,8 @@ import trimesh
 from shapegen_jax.errors import ConfigError, MeshLoadError
 from shapegen_jax.shapes import procedural, sources
 from shapegen_jax.shapes.mesh_io import load_mesh, load_shape, to_canonical_frame
-from shapegen_jax.shapes.orientation import MIN_CONFIDENCE, estimate_front
+from shapegen_jax.shapes.orientation import (MIN_CONFIDENCE, estimate_front,
+                                             protrusion_classes)
 
 SHARED_MESHES = Path(__file__).resolve().parents[1] / "../shared/meshes"
 needs_shared = pytest.mark.skipif(not SHARED_MESHES.is_dir(),
@@ -159,6 +160,31 @@ def test_front_of_procedural_shapes(category, seed):
     yaw = float(YAWS[seed % len(YAWS)])
     turned = estimate_front(turned_about_z(mesh, yaw), category, NUM_POINTS)
     assert angle_error_deg(turned.angle, yaw) < 2.0
+
+
+@pytest.mark.parametrize("category,seed", [("mug", 0), ("kettle", 1)])
+def test_protrusion_classes_follow_the_parts(category, seed):
+    """The part classes that L_cov can pair by (WarpFitConfig.coverage_parts), from the
+    geometry alone, against the procedural shapes' own part labels: the body (and a
+    kettle's lid) is class 0, a mug's handle and a kettle's spout (in front, +x) 1, a
+    side handle (behind) 2. Measured: body 100 %, mug handle 94 %, spout 88 %, kettle
+    handle 83 % (its roots on the body wall are body). Free of unit and height."""
+    shape = procedural.make_shape(category, seed)
+    points, faces = trimesh.sample.sample_surface(shape.mesh, 8000, seed=0)
+    classes = protrusion_classes(points)
+    part = shape.face_parts[faces]
+    names = list(shape.part_names)
+
+    def share(name, label):
+        return float(np.mean(classes[part == names.index(name)] == label))
+
+    assert share("body", 0) > 0.99
+    if category == "mug":
+        assert share("handle", 1) > 0.85
+    else:
+        assert share("lid", 0) > 0.99 and share("spout", 1) > 0.8 and share("handle", 2) > 0.75
+    moved = points * 100.0 + np.array([0.0, 0.0, 3.0])
+    np.testing.assert_array_equal(protrusion_classes(moved), classes)
 
 
 # ----------------------------------------------------------------------------- errors

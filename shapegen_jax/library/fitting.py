@@ -18,6 +18,7 @@ from jax.sharding import Mesh
 import numpy as np
 
 from shapegen_jax.library.composite import RefineConfig
+from shapegen_jax.shapes.orientation import protrusion_classes
 from shapegen_jax.shapes.sample_cache import training_samples
 from shapegen_jax.shapes.samplers import SDFSampleConfig, sample_surface
 from shapegen_jax.shapes.sources import ShapeRecord
@@ -154,10 +155,15 @@ def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
     """Points [Ns, 3] on a shape's unit-cube surface, for L_cov and the CPD start;
     [Ns, 6] with their
     outward normals (oriented by the ground-truth SDF; zero on a single sheet) when L_cov
-    pairs by normals."""
+    pairs by normals, or with their one-hot part class (body, front, back:
+    `protrusion_classes` of the canonical shape) when it pairs by parts."""
     if not config.warp.coverage_normals:
-        return sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
-                              orient=False)[0]
+        points = sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
+                                orient=False)[0]
+        if not config.warp.coverage_parts:
+            return points
+        classes = protrusion_classes(record.normalization.to_metric(points))
+        return np.concatenate([points, np.eye(3, dtype=points.dtype)[classes]], axis=1)
     return np.concatenate(sample_surface(record.mesh_unit, config.warp_surface_points,
                                          seed=0, orient=True,
                                          sheet_wall=config.warp_sheet_wall), axis=1)

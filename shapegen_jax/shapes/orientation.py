@@ -38,6 +38,10 @@ HEIGHT_BINS = 20
 AZIMUTH_BINS = 36
 # Protrusion: farther outside the body than this fraction of the widest body radius.
 PROTRUSION_MARGIN = 0.15
+# Part classes (`protrusion_classes`): a sample this fraction of the widest body radius
+# outside the body at its height is a handle's or spout's. Measured on the shared
+# kettles (0.1): kettle_1 83 / 7 / 10 % body / front / back, kettle_4 93 / 4 / 3 %.
+PART_MARGIN = 0.1
 # Fewer protruding samples than this is no protrusion at all (a cylinder, a sphere).
 MIN_PROTRUDING = 10
 # Axis refit: a closed ring fills this share of its azimuth bins; shell samples over
@@ -125,6 +129,32 @@ def _refit_axis(points: np.ndarray) -> np.ndarray:
     return center
 
 
+def _body_profile(points: np.ndarray):
+    """Steps 1-2 of the module docstring on z-up samples [N, 3] with the base at z = 0:
+    (the refit axis xy [2]; radius [N], azimuth [N] and azimuth bin [N] about it;
+    excess [N] = radius - the body radius at the sample's height; R, the widest body
+    radius)."""
+    center = _refit_axis(points)
+    radius, azimuth, height_bin, azimuth_bin = _bins(points, center)
+    largest, _ = _shell(radius, height_bin, azimuth_bin)
+    body = np.median(largest, axis=1)
+    return (center, radius, azimuth, azimuth_bin, radius - body[height_bin],
+            float(body.max()))
+
+
+def protrusion_classes(points: np.ndarray) -> np.ndarray:
+    """Which geometric part each surface sample [N, 3] of a canonical mug or kettle (z
+    up, front +x, body axis near x = y = 0; any unit) belongs to, from its shape alone:
+    0 the body, 1 what sticks out of it in front (a kettle's spout, a mug's handle), 2
+    what sticks out behind (a kettle's handle). A sample sticks out when it is over
+    PART_MARGIN * R outside the body radius at its height. Returns int [N]."""
+    points = np.asarray(points, np.float64).copy()
+    points[:, 2] -= points[:, 2].min()
+    _, _, azimuth, _, excess, reach = _body_profile(points)
+    out = excess > PART_MARGIN * reach
+    return np.where(out, np.where(np.abs(azimuth) < np.pi / 2, 1, 2), 0)
+
+
 def _resultant(azimuth: np.ndarray, weight: np.ndarray) -> tuple[float, float]:
     """Weighted circular mean angle and resultant length in [0, 1]."""
     total = np.sum(weight * np.exp(1j * azimuth))
@@ -200,12 +230,7 @@ def estimate_front(mesh: trimesh.Trimesh, category: str, num_points: int = 20000
                           "known: " + ", ".join(CATEGORIES))
     points = np.asarray(trimesh.sample.sample_surface(mesh, num_points, seed=seed)[0])
     points[:, 2] -= points[:, 2].min()
-    center = _refit_axis(points)
-    radius, azimuth, height_bin, azimuth_bin = _bins(points, center)
-    largest, _ = _shell(radius, height_bin, azimuth_bin)
-    body = np.median(largest, axis=1)
-    reach = float(body.max())
-    excess = radius - body[height_bin]
+    center, radius, azimuth, azimuth_bin, excess, reach = _body_profile(points)
     protrudes = (excess > PROTRUSION_MARGIN * reach) & (radius > reach)
     share = float(protrudes.mean())
     detail = {"axis_offset": center.tolist(), "body_radius": reach, "protrusion_share": share}
@@ -238,4 +263,5 @@ def estimate_front(mesh: trimesh.Trimesh, category: str, num_points: int = 20000
     return FrontEstimate(angle=angle, confidence=confidence, detail=detail)
 
 
-__all__ = ["CATEGORIES", "FrontEstimate", "MIN_CONFIDENCE", "estimate_front"]
+__all__ = ["CATEGORIES", "FrontEstimate", "MIN_CONFIDENCE", "PART_MARGIN", "estimate_front",
+           "protrusion_classes"]

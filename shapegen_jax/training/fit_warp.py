@@ -77,6 +77,11 @@ class WarpFitConfig:
     # L_cov pairs only points whose normals face one way (measured on the real mugs:
     # better on two-sheet walls, broken on a single sheet; README, off by default).
     coverage_normals: bool = False
+    # L_cov pairs only points of the same geometric part: the body, what sticks out in
+    # front, what sticks out behind (shapes/orientation.protrusion_classes, from each
+    # shape's geometry alone; not in the paper). Measured on the shared kettles: the
+    # spout's root, which every other setting left on the body wall (README).
+    coverage_parts: bool = False
     prealign: bool = True  # start from the per-axis bbox scaling source -> target (not in the paper).
     # With model.start_centres = M > 0, the start field is non-rigid CPD of M surface
     # points of the scaled source onto M of the target (geometry/cpd.py), with these:
@@ -96,6 +101,9 @@ class WarpFitConfig:
             raise ConfigError("warp fit config: batch_size must be at least 2 (point pairs)")
         if self.clamp <= 0:
             raise ConfigError(f"warp fit config: clamp must be positive, got {self.clamp}")
+        if self.coverage_normals and self.coverage_parts:
+            raise ConfigError("warp fit config: coverage_normals and coverage_parts "
+                              "cannot both be on (L_cov pairs by one of them)")
         if self.coverage_weight < 0:
             raise ConfigError(f"warp fit config: coverage_weight must be >= 0, got "
                               f"{self.coverage_weight}")
@@ -103,6 +111,13 @@ class WarpFitConfig:
             if len(getattr(self, name)) != NUM_INTERMEDIATES:
                 raise ConfigError(f"warp fit config: {name} needs {NUM_INTERMEDIATES} "
                                   f"values, got {getattr(self, name)}")
+
+
+def pairing_width(config: WarpFitConfig) -> int:
+    """Columns of L_cov's surface points: xyz, and 3 more that decide which pairs count
+    (outward normals, or one-hot part classes; `losses.coverage_loss` pairs points
+    whose extra columns have a positive dot product, and zeros with any)."""
+    return 6 if config.coverage_normals or config.coverage_parts else 3
 
 
 def make_optimizer(config: WarpFitConfig) -> optax.GradientTransformation:
@@ -225,7 +240,7 @@ def _warp_loss(config: WarpFitConfig, sdf_model: SDFModelConfig):
         total = l_sdf + a_pw * l_pw + a_pp * l_pp
         if config.coverage_weight > 0:
             source, target = batch["source_surface"], batch["target_surface"]
-            normals = ((source[:, 3:], target[:, 3:]) if config.coverage_normals
+            normals = ((source[:, 3:], target[:, 3:]) if pairing_width(config) == 6
                        else (None, None))
             l_cov = losses.coverage_loss(warp_apply(warp_params, source[:, :3])[0],
                                          target[:, :3], *normals)
@@ -245,7 +260,8 @@ def _objective(config: WarpFitConfig, sdf_model: SDFModelConfig) -> loop.Objecti
     (`warp_start_fields`), "points": [N, 3],
     "source_sdf": [N],
     "count": [], "source_surface": [Ns, 3], "target_surface": [Nt, 3]} ([.., 6] with
-    outward normals under coverage_normals); a batch is
+    outward normals under coverage_normals, one-hot part classes under coverage_parts);
+    a batch is
     `batch_size` of the first `count` source rows and `coverage_points` of each surface.
     """
     def sample(data, data_key, step):
@@ -338,12 +354,14 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
                               "target_surface points")
         source_surface = np.asarray(source_surface, np.float32)
         target_surface = np.asarray(target_surface, np.float32)
-        width = 6 if config.coverage_normals else 3
+        width = pairing_width(config)
         for name, surface in (("source_surface", source_surface),
                               ("target_surface", target_surface)):
             if surface.shape[-1] != width:
                 raise ConfigError(f"fit_warps: {name} must be [..., N, {width}] (points"
-                                  + (" and outward normals" if width == 6 else "")
+                                  + ((" and outward normals" if config.coverage_normals
+                                      else " and one-hot part classes")
+                                     if width == 6 else "")
                                   + f"), got shape {surface.shape}")
         chex.assert_shape(source_surface, ((num_warps,) if not shared else ()) + (None, width))
         chex.assert_shape(target_surface, (num_warps, None, width))
