@@ -157,16 +157,16 @@ def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
     outward normals (oriented by the ground-truth SDF; zero on a single sheet) when L_cov
     pairs by normals, or with their one-hot part class (body, front, back:
     `protrusion_classes` of the canonical shape) when it pairs by parts."""
-    if not config.warp.coverage_normals:
-        points = sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
-                                orient=False)[0]
-        if not config.warp.coverage_parts:
-            return points
-        classes = protrusion_classes(record.normalization.to_metric(points))
-        return np.concatenate([points, np.eye(3, dtype=points.dtype)[classes]], axis=1)
-    return np.concatenate(sample_surface(record.mesh_unit, config.warp_surface_points,
-                                         seed=0, orient=True,
-                                         sheet_wall=config.warp_sheet_wall), axis=1)
+    if config.warp.coverage_normals:
+        return np.concatenate(sample_surface(record.mesh_unit, config.warp_surface_points,
+                                             seed=0, orient=True,
+                                             sheet_wall=config.warp_sheet_wall), axis=1)
+    points = sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
+                            orient=False)[0]
+    if not config.warp.coverage_parts:
+        return points
+    classes = protrusion_classes(record.normalization.to_metric(points))
+    return np.concatenate([points, np.eye(3, dtype=points.dtype)[classes]], axis=1)
 
 
 def _surface_pair(sources: ShapeRecord | Sequence[ShapeRecord],

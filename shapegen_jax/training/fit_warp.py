@@ -355,14 +355,13 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         source_surface = np.asarray(source_surface, np.float32)
         target_surface = np.asarray(target_surface, np.float32)
         width = pairing_width(config)
+        columns = ("points" if width == 3 else "points and outward normals"
+                   if config.coverage_normals else "points and one-hot part classes")
         for name, surface in (("source_surface", source_surface),
                               ("target_surface", target_surface)):
             if surface.shape[-1] != width:
-                raise ConfigError(f"fit_warps: {name} must be [..., N, {width}] (points"
-                                  + ((" and outward normals" if config.coverage_normals
-                                      else " and one-hot part classes")
-                                     if width == 6 else "")
-                                  + f"), got shape {surface.shape}")
+                raise ConfigError(f"fit_warps: {name} must be [..., N, {width}] ({columns}), "
+                                  f"got shape {surface.shape}")
         chex.assert_shape(source_surface, ((num_warps,) if not shared else ()) + (None, width))
         chex.assert_shape(target_surface, (num_warps, None, width))
     else:  # one dummy point each: the loss does not read them
