@@ -190,7 +190,8 @@ def test_vmapped_fit_equals_looped_fits():
 
 
 def test_vmapped_fit_with_coverage_equals_looped_fits():
-    config = dataclasses.replace(TINY, coverage_weight=1.0, coverage_points=64)
+    config = dataclasses.replace(TINY, coverage_weight=1.0, coverage_points=64,
+                                 coverage_pairing="nearest")
     points, sdf, counts = _sources([900, 600])
     targets, keys = _targets(2), shape_keys(3, 2)
     rng = np.random.default_rng(5)
@@ -211,17 +212,17 @@ def test_vmapped_fit_with_coverage_equals_looped_fits():
     # Pairing by normals needs the normals beside the points.
     with pytest.raises(ConfigError, match=r"source_surface must be \[\.\.\., N, 6\]"):
         fit_warps(points, sdf, targets, TINY_SDF, keys,
-                  dataclasses.replace(config, coverage_normals=True), source_counts=counts,
-                  source_surface=source_surface, target_surface=target_surface,
-                  progress=False)
-    # So does pairing by part classes, and only one of the two pairings at a time.
+                  dataclasses.replace(config, coverage_pairing="normals"),
+                  source_counts=counts, source_surface=source_surface,
+                  target_surface=target_surface, progress=False)
+    # So does pairing by part classes (the default), and an unknown pairing is refused.
     with pytest.raises(ConfigError, match=r"N, 6\] \(points and one-hot part classes\)"):
         fit_warps(points, sdf, targets, TINY_SDF, keys,
-                  dataclasses.replace(config, coverage_parts=True), source_counts=counts,
-                  source_surface=source_surface, target_surface=target_surface,
-                  progress=False)
-    with pytest.raises(ConfigError, match="coverage_normals and coverage_parts"):
-        dataclasses.replace(config, coverage_normals=True, coverage_parts=True)
+                  dataclasses.replace(config, coverage_pairing="parts"),
+                  source_counts=counts, source_surface=source_surface,
+                  target_surface=target_surface, progress=False)
+    with pytest.raises(ConfigError, match="coverage_pairing must be one of nearest, normals"):
+        dataclasses.replace(config, coverage_pairing="both")
 
 
 def test_fit_resumes_after_interruption(tmp_path, monkeypatch):

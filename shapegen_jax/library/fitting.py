@@ -39,7 +39,7 @@ class LibraryConfig:
     warp: WarpFitConfig = WarpFitConfig()
     warp_band: float = 0.2  # warp inputs: source samples with |sdf| <= band (paper: 0.2).
     warp_surface_points: int = 50_000  # surface points per shape drawn from for L_cov.
-    # With warp.coverage_normals: a surface point whose inward ray meets nothing within
+    # With warp.coverage_pairing "normals": a surface point whose inward ray meets nothing within
     # this (unit cube) is a single sheet, and its normal is not trusted (the shared
     # mugs' walls are 0.03-0.07 thick, their cavities 0.4 and more across).
     warp_sheet_wall: float = 0.15
@@ -157,13 +157,13 @@ def _surface(record: ShapeRecord, config: LibraryConfig) -> np.ndarray:
     outward normals (oriented by the ground-truth SDF; zero on a single sheet) when L_cov
     pairs by normals, or with their one-hot part class (body, front, back:
     `protrusion_classes` of the canonical shape) when it pairs by parts."""
-    if config.warp.coverage_normals:
+    if config.warp.coverage_pairing == "normals":
         return np.concatenate(sample_surface(record.mesh_unit, config.warp_surface_points,
                                              seed=0, orient=True,
                                              sheet_wall=config.warp_sheet_wall), axis=1)
     points = sample_surface(record.mesh_unit, config.warp_surface_points, seed=0,
                             orient=False)[0]
-    if not config.warp.coverage_parts:
+    if config.warp.coverage_pairing == "nearest":
         return points
     classes = protrusion_classes(record.normalization.to_metric(points))
     return np.concatenate([points, np.eye(3, dtype=points.dtype)[classes]], axis=1)

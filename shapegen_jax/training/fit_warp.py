@@ -48,6 +48,7 @@ from shapegen_jax.training.checkpoint import fingerprint
 from shapegen_jax.utils.config_flags import to_dict
 
 LOSS_TERMS = ("sdf", "pw", "pp", "cov")
+COVERAGE_PAIRINGS = ("nearest", "normals", "parts")  # WarpFitConfig.coverage_pairing
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,14 +75,15 @@ class WarpFitConfig:
     ramp_fraction: float = 0.05  # share of the run over which a_pw falls and a_pp rises.
     coverage_weight: float = 1.0  # weight of L_cov (not in the paper; 0 = the paper's loss).
     coverage_points: int = 1024  # surface points per side per step for L_cov.
-    # L_cov pairs only points whose normals face one way (measured on the real mugs:
-    # better on two-sheet walls, broken on a single sheet; README, off by default).
-    coverage_normals: bool = False
-    # L_cov pairs only points of the same geometric part: the body, what sticks out in
-    # front, what sticks out behind (shapes/orientation.protrusion_classes, from each
-    # shape's geometry alone; not in the paper). Measured on the shared kettles: the
-    # spout's root, which every other setting left on the body wall (README).
-    coverage_parts: bool = False
+    # Which target and warped source points L_cov may pair (not in the paper):
+    # "nearest": the nearest point of all (the first version);
+    # "normals": only points whose normals face one way (measured on the real mugs:
+    #   better on two-sheet walls, broken on a single sheet; README);
+    # "parts": only points of the same geometric part: the body, what sticks out in
+    #   front, what sticks out behind (shapes/orientation.protrusion_classes, from each
+    #   shape's geometry alone). The default since stop 33: it moves the kettle spout's
+    #   root off the body wall, 88.3 -> 92.2 % on the shared kettles (README).
+    coverage_pairing: str = "parts"
     prealign: bool = True  # start from the per-axis bbox scaling source -> target (not in the paper).
     # With model.start_centres = M > 0, the start field is non-rigid CPD of M surface
     # points of the scaled source onto M of the target (geometry/cpd.py), with these:
@@ -101,9 +103,9 @@ class WarpFitConfig:
             raise ConfigError("warp fit config: batch_size must be at least 2 (point pairs)")
         if self.clamp <= 0:
             raise ConfigError(f"warp fit config: clamp must be positive, got {self.clamp}")
-        if self.coverage_normals and self.coverage_parts:
-            raise ConfigError("warp fit config: coverage_normals and coverage_parts "
-                              "cannot both be on (L_cov pairs by one of them)")
+        if self.coverage_pairing not in COVERAGE_PAIRINGS:
+            raise ConfigError(f"warp fit config: coverage_pairing must be one of "
+                              f"{', '.join(COVERAGE_PAIRINGS)}, got {self.coverage_pairing!r}")
         if self.coverage_weight < 0:
             raise ConfigError(f"warp fit config: coverage_weight must be >= 0, got "
                               f"{self.coverage_weight}")
@@ -117,7 +119,7 @@ def pairing_width(config: WarpFitConfig) -> int:
     """Columns of L_cov's surface points: xyz, and 3 more that decide which pairs count
     (outward normals, or one-hot part classes; `losses.coverage_loss` pairs points
     whose extra columns have a positive dot product, and zeros with any)."""
-    return 6 if config.coverage_normals or config.coverage_parts else 3
+    return 3 if config.coverage_pairing == "nearest" else 6
 
 
 def make_optimizer(config: WarpFitConfig) -> optax.GradientTransformation:
@@ -260,7 +262,7 @@ def _objective(config: WarpFitConfig, sdf_model: SDFModelConfig) -> loop.Objecti
     (`warp_start_fields`), "points": [N, 3],
     "source_sdf": [N],
     "count": [], "source_surface": [Ns, 3], "target_surface": [Nt, 3]} ([.., 6] with
-    outward normals under coverage_normals, one-hot part classes under coverage_parts);
+    outward normals or one-hot part classes, by coverage_pairing);
     a batch is
     `batch_size` of the first `count` source rows and `coverage_points` of each surface.
     """
@@ -355,8 +357,8 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         source_surface = np.asarray(source_surface, np.float32)
         target_surface = np.asarray(target_surface, np.float32)
         width = pairing_width(config)
-        columns = ("points" if width == 3 else "points and outward normals"
-                   if config.coverage_normals else "points and one-hot part classes")
+        columns = {"nearest": "points", "normals": "points and outward normals",
+                   "parts": "points and one-hot part classes"}[config.coverage_pairing]
         for name, surface in (("source_surface", source_surface),
                               ("target_surface", target_surface)):
             if surface.shape[-1] != width:

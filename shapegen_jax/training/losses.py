@@ -146,7 +146,8 @@ def coverage_loss(warped_source_surface: jax.Array, target_surface: jax.Array,
     its way, so an outer wall is not covered by the inner wall behind it; a zero normal
     (a single sheet, which faces both ways) pairs with any. A target point with no such
     partner in the batch falls back to the nearest of all. One-hot part classes in
-    place of the normals (WarpFitConfig.coverage_parts) pair points of one part only.
+    place of the normals (WarpFitConfig.coverage_pairing "parts") pair points of one part
+    only.
     """
     chex.assert_rank([warped_source_surface, target_surface], 2)
     # Only the choice of neighbour needs all pairs, and it has no gradient: |a|^2 + |b|^2
