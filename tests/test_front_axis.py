@@ -164,10 +164,10 @@ def test_front_of_procedural_shapes(category, seed):
 
 @pytest.mark.parametrize("category,seed", [("mug", 0), ("kettle", 1)])
 def test_protrusion_classes_follow_the_parts(category, seed):
-    """The part classes that L_cov can pair by (WarpFitConfig.coverage_pairing "parts"), from the
-    geometry alone, against the procedural shapes' own part labels: the body (and a
-    kettle's lid) is class 0, a mug's handle and a kettle's spout (in front, +x) 1, a
-    side handle (behind) 2. Measured: body 100 %, mug handle 94 %, spout 88 %, kettle
+    """The part classes that L_cov pairs by (WarpFitConfig.coverage_pairing "parts"),
+    from the geometry alone, against the procedural shapes' own part labels: the body
+    (and a kettle's lid) is class 0, a mug's handle and a kettle's spout (in front, +x)
+    1, a side handle (behind) 2. Measured: body 100 %, mug handle 94 %, spout 88 %, kettle
     handle 83 % (its roots on the body wall are body). Free of unit and height."""
     shape = procedural.make_shape(category, seed)
     points, faces = trimesh.sample.sample_surface(shape.mesh, 8000, seed=0)

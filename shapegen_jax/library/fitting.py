@@ -39,9 +39,9 @@ class LibraryConfig:
     warp: WarpFitConfig = WarpFitConfig()
     warp_band: float = 0.2  # warp inputs: source samples with |sdf| <= band (paper: 0.2).
     warp_surface_points: int = 50_000  # surface points per shape drawn from for L_cov.
-    # With warp.coverage_pairing "normals": a surface point whose inward ray meets nothing within
-    # this (unit cube) is a single sheet, and its normal is not trusted (the shared
-    # mugs' walls are 0.03-0.07 thick, their cavities 0.4 and more across).
+    # With warp.coverage_pairing "normals": a surface point whose inward ray meets
+    # nothing within this (unit cube) is a single sheet, and its normal is not trusted
+    # (the shared mugs' walls are 0.03-0.07 thick, their cavities 0.4 and more across).
     warp_sheet_wall: float = 0.15
     refine: RefineConfig = RefineConfig()
 

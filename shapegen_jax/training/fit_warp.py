@@ -83,7 +83,7 @@ class WarpFitConfig:
     #   front, what sticks out behind (shapes/orientation.protrusion_classes, from each
     #   shape's geometry alone). The default since stop 33: it moves the kettle spout's
     #   root off the body wall, 88.3 -> 92.2 % on the shared kettles (README).
-    coverage_pairing: str = "parts"
+    coverage_pairing: str = "parts"  # which points L_cov pairs: nearest, normals or parts.
     prealign: bool = True  # start from the per-axis bbox scaling source -> target (not in the paper).
     # With model.start_centres = M > 0, the start field is non-rigid CPD of M surface
     # points of the scaled source onto M of the target (geometry/cpd.py), with these:
