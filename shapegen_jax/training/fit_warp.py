@@ -48,7 +48,9 @@ from shapegen_jax.training.checkpoint import fingerprint
 from shapegen_jax.utils.config_flags import to_dict
 
 LOSS_TERMS = ("sdf", "pw", "pp", "cov")
-COVERAGE_PAIRINGS = ("nearest", "normals", "parts")  # WarpFitConfig.coverage_pairing
+# WarpFitConfig.coverage_pairing: the columns of L_cov's surface points each one needs.
+COVERAGE_PAIRINGS = {"nearest": "points", "normals": "points and outward normals",
+                     "parts": "points and one-hot part classes"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -357,8 +359,7 @@ def fit_warps(source_points: jax.Array, source_sdf: jax.Array, target_sdf_params
         source_surface = np.asarray(source_surface, np.float32)
         target_surface = np.asarray(target_surface, np.float32)
         width = pairing_width(config)
-        columns = {"nearest": "points", "normals": "points and outward normals",
-                   "parts": "points and one-hot part classes"}[config.coverage_pairing]
+        columns = COVERAGE_PAIRINGS[config.coverage_pairing]
         for name, surface in (("source_surface", source_surface),
                               ("target_surface", target_surface)):
             if surface.shape[-1] != width:
