@@ -341,20 +341,31 @@ def test_click_in_the_browser_records_the_vertex_under_the_pointer(demo_dir, pag
     client = list(tool.server.get_clients().values())[-1]
     frame = tool._mesh_frames["mug"]
     centre = T.apply(frame, tool.recording.objects["mug"].mesh.bounds.mean(0)[None])[0]
+    # The page applies a camera set here some time later (seconds under load) and then
+    # reports its own camera back: wait for a report of the new view, so that the click
+    # below casts its ray from it.
+    reported = []
+    client.camera.on_update(lambda camera: reported.append(
+        (np.array(camera.position), np.array(camera.look_at))))
+    position = centre + np.array([-0.35, -0.05, 0.12])
     client.camera.fov = np.deg2rad(40.0)
     client.camera.up_direction = (0.0, 0.0, 1.0)
-    client.camera.position = centre + np.array([-0.35, -0.05, 0.12])
+    client.camera.position = position
     client.camera.look_at = centre   # after position: viser moves look_at with it
-    assert wait_until(lambda: np.allclose(client.camera.look_at, centre, atol=1e-6))
+    assert wait_until(lambda: any(np.allclose(p, position, atol=1e-4)
+                                  and np.allclose(q, centre, atol=1e-4)
+                                  for p, q in list(reported)), timeout=90.0), (
+        "the page never reported the camera it was given")
     time.sleep(0.5)
     k, pixel = visible_vertex(tool, "mug", client.camera, browser.canvas_size())
     vertex = tool.recording.objects["mug"].mesh.vertices[k]
     tool.target_dropdown.value = TARGET_GRIPPER
     recorded = []
-    # The page applies the new camera after a delay that grows with the machine's load,
-    # and a click before that casts the old camera's ray: click again (on a cleared
-    # keypoint) until a click lands, and judge the click that did.
-    for _ in range(5):
+    # A click the page handles while it still draws the old view casts the old ray:
+    # click again (on a cleared keypoint) until a click lands, and judge the click that
+    # did.
+    deadline = time.monotonic() + 90.0
+    while time.monotonic() < deadline:
         tool.draft.set_gripper_keypoint("mug", None)
         browser.click_canvas(*pixel)
         if wait_until(lambda: tool.draft.objects["mug"].gripper_keypoint is not None,
