@@ -456,7 +456,7 @@ def test_gripper_correction_moves_the_arm_pixels(hand_demo):
     assert np.linalg.norm(plan.offsets, axis=1).min() > 0.003
     np.testing.assert_allclose(plan.actions[:, :3, 3] - demo.actions[:, :3, 3],
                                plan.offsets @ demo.camera.T_c2b[:3, :3].T, atol=1e-5)
-    nogac = plan_episode(demo, sub, nogac=True)
+    nogac = plan_episode(demo, sub, GenerationConfig(nogac=True))
     np.testing.assert_allclose(nogac.actions, demo.actions, atol=1e-5)
     # The arm's 3D points move by the offset: compare the centroid of the arm above the
     # mug in the source and the composite, frame 0.
@@ -474,7 +474,7 @@ def test_gripper_correction_moves_the_arm_pixels(hand_demo):
 def test_nofwa_keeps_identity_alignments(hand_demo):
     demo, _ = hand_demo
     sub = identity_substitution(demo, shift=np.array([0.02, 0.0, 0.0]))
-    plan = plan_episode(demo, sub, nofwa=True)
+    plan = plan_episode(demo, sub, GenerationConfig(nofwa=True))
     np.testing.assert_allclose(plan.alignments, np.tile(np.eye(4), (demo.num_frames, 1, 1)),
                                atol=1e-6)
     np.testing.assert_allclose(plan.poses, demo.objects["mug"].poses, atol=1e-5)
@@ -578,7 +578,8 @@ def test_substituted_anchor_moves_the_spout_with_the_rim(pour_demo):
     np.testing.assert_allclose(plain.anchors, np.tile(np.eye(4), (demo.num_frames, 1, 1)),
                                atol=1e-5)
     # nofwa: no alignment of either object.
-    nofwa = plan_episode(demo, attach_anchor(demo, kettle, mug), nofwa=True)
+    nofwa = plan_episode(demo, attach_anchor(demo, kettle, mug),
+                         GenerationConfig(nofwa=True))
     np.testing.assert_allclose(nofwa.anchor_poses, source, atol=1e-5)
     assert [m for m, _ in plan.objects(attach_anchor(demo, kettle, mug))] == [kettle.mesh,
                                                                               mug.mesh]

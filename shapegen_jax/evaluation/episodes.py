@@ -32,6 +32,7 @@ from tqdm import tqdm
 from shapegen_jax.correspondence import baselines
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import ConfigError
+from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.planning import plan_episode
 from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, anchor_objects,
                                                   substitutions)
@@ -234,7 +235,8 @@ def replay_substitution(setup: TaskSetup, demo_index: int, sub, variant: str,
     if variant == "source":
         actions = np.asarray(demo.actions, np.float64)
     else:
-        plan = plan_episode(demo, sub, nofwa=variant == "nofwa", nogac=variant == "nogac")
+        plan = plan_episode(demo, sub, GenerationConfig(nofwa=variant == "nofwa",
+                                                         nogac=variant == "nogac"))
         actions = np.asarray(plan.actions, np.float64)
     result = replay(setup.task, setup.worlds[demo_index].layout, obj, start, actions,
                     np.asarray(demo.gripper, np.float64), static)

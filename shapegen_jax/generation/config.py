@@ -23,4 +23,7 @@ class GenerationConfig:
     max_frames: int = 0  # generate only the first max_frames frames; 0: all.
     nofwa: bool = False  # ablation "w/o f.w.a.": no function-aware alignment, only scaling.
     nogac: bool = False  # ablation "w/o g.a.c.": no gripper action correction.
+    approach_clearance: float = 0.003  # m the open fingers are kept from S_j on the way in, by moving the corrected actions (generation/clearance.py; not in the paper); 0: off.
+    finger_size: tuple[float, ...] = (0.020, 0.008, 0.050)  # the gripper's finger boxes x, y, z (m) in the EE frame (z approach, y closing); default: the embedded world's gripper.
+    finger_tip_reach: float = 0.010  # m past the TCP along z that the fingertips reach.
     seed: int = 0  # seeds sampling and plugging.

@@ -43,6 +43,9 @@ def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
         "gripper_keypoint": (None if substitution.gripper_keypoint is None
                              else np.asarray(substitution.gripper_keypoint).tolist()),
         "max_gripper_offset_m": float(np.linalg.norm(plan.offsets, axis=1).max()),
+        "approach_clearance": config.approach_clearance,
+        "max_approach_push_m": (0.0 if plan.pushes is None
+                                else float(np.linalg.norm(plan.pushes, axis=1).max())),
         "anchor_object": None if anchor is None else anchor.object_name,
         "anchor_shape": None if anchor is None else anchor.shape_name,
         "anchor_scale": None if anchor is None else anchor.scale,
@@ -93,7 +96,7 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
     episodes = []
     start = time.perf_counter()
     for ordinal, sub in zip(ordinals, subs):
-        plan = plan_episode(demo, sub, config.nofwa, config.nogac)
+        plan = plan_episode(demo, sub, config)
         t_plan = time.perf_counter()
         objects = [(renderer_of(mesh), poses) for mesh, poses in plan.objects(sub)]
         timings["plan"] = timings.get("plan", 0.0) + t_plan - start

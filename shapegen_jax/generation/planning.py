@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from shapegen_jax.generation import alignment, gripper
+from shapegen_jax.generation import alignment, clearance, gripper
+from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.substitution import Substitution
 from shapegen_jax.geometry import transforms
 
@@ -27,7 +28,8 @@ class EpisodePlan:
       keyframes: [F, 4, 4] T~_{t_i}; anchors_keyframes: [F, 4, 4] T^_{t_i}.
       alignments: [L, 4, 4] T~_t; anchors: [L, 4, 4] T^_t.
       poses: [L, 4, 4] T_j(t), S_j -> camera.
-      offsets: [L, 3] camera-frame t of T^g_t.
+      offsets: [L, 3] camera-frame t of T^g_t (the approach clearance's push included).
+      pushes: [L, 3] the approach clearance's share of offsets, camera frame.
       actions: [L, 4, 4] corrected a_t' in the base frame.
       anchor_poses: [L, 4, 4] the substituted anchor object -> camera, or None.
     """
@@ -40,6 +42,7 @@ class EpisodePlan:
     offsets: np.ndarray
     actions: np.ndarray
     anchor_poses: np.ndarray | None = None
+    pushes: np.ndarray | None = None
 
     def objects(self, substitution: "Substitution") -> list[tuple[trimesh.Trimesh, np.ndarray]]:
         """(mesh, [L, 4, 4] poses -> camera) of every substituted object to draw."""
@@ -74,11 +77,13 @@ def _keyframes(functionals, point_sets, mapped_sets, nofwa: bool):
         jnp.asarray(points), jnp.asarray(mapped), jnp.asarray(weights), rigid))
 
 
-def plan_episode(demo, substitution: Substitution, nofwa: bool = False,
-                 nogac: bool = False) -> EpisodePlan:
+def plan_episode(demo, substitution: Substitution,
+                 config: GenerationConfig = GenerationConfig()) -> EpisodePlan:
     """Steps 2 and 3: alignments, T_j(t), gripper offsets and corrected actions (jnp,
-    all frames at once). A substituted anchor object is aligned by its own functionals
-    first, so that T^ can aim at where its anchor points now are."""
+    all frames at once), under config's nofwa, nogac and approach_clearance. A
+    substituted anchor object is aligned by its own functionals first, so that T^ can
+    aim at where its anchor points now are."""
+    nofwa, nogac = config.nofwa, config.nogac
     name = substitution.object_name
     source = demo.objects[name]
     annotation = demo.annotation.objects[name]
@@ -109,12 +114,36 @@ def plan_episode(demo, substitution: Substitution, nofwa: bool = False,
         offsets = gripper.gripper_offsets(
             poses_a, poses_j, jnp.asarray(annotation.gripper_keypoint, jnp.float32),
             jnp.asarray(substitution.gripper_keypoint, jnp.float32))
-    actions = gripper.correct_actions(jnp.asarray(demo.actions, jnp.float32), offsets,
-                                      jnp.asarray(demo.camera.T_c2b, jnp.float32))
+    c2b = jnp.asarray(demo.camera.T_c2b, jnp.float32)
+    actions = gripper.correct_actions(jnp.asarray(demo.actions, jnp.float32), offsets, c2b)
+    pushes = np.zeros((length, 3), np.float32)
+    if config.approach_clearance > 0 and not nogac and annotation.gripper_keypoint is not None:
+        pushes = _approach_pushes(demo, substitution, np.asarray(poses_a), np.asarray(poses_j),
+                                  np.asarray(actions), config)
+        offsets = offsets + jnp.asarray(pushes)
+        actions = gripper.correct_actions(jnp.asarray(demo.actions, jnp.float32), offsets, c2b)
     return EpisodePlan(keyframes=np.asarray(keyframes), anchor_keyframes=np.asarray(
         anchor_keyframes), alignments=np.asarray(alignments), anchors=np.asarray(anchors),
         poses=np.asarray(poses_j), offsets=np.asarray(offsets), actions=np.asarray(actions),
-        anchor_poses=anchor_poses)
+        anchor_poses=anchor_poses, pushes=pushes)
+
+
+def _approach_pushes(demo, substitution: Substitution, poses_a: np.ndarray,
+                     poses_j: np.ndarray, actions: np.ndarray,
+                     config: GenerationConfig) -> np.ndarray:
+    """The approach clearance's camera-frame offsets [L, 3] (generation/clearance.py)
+    for the gripper-corrected actions [L, 4, 4]; poses_a / poses_j: [L, 4, 4] S_a / S_j
+    -> camera."""
+    fingers = clearance.FingerGeometry(tuple(config.finger_size), config.finger_tip_reach)
+    c2b = np.asarray(demo.camera.T_c2b, np.float64)
+    window = clearance.approach_window(demo.gripper, poses_a)
+    object_poses = np.einsum("ij,fjk->fik", c2b, poses_j)
+    points = clearance.surface_points(substitution.mesh, actions, object_poses, window,
+                                      seed=config.seed)
+    push_b = clearance.approach_push(actions, demo.gripper, object_poses, points,
+                                     config.approach_clearance, fingers, window)
+    # Base-frame pushes to camera-frame offsets: correct_actions adds R_c2b t.
+    return (push_b @ c2b[:3, :3]).astype(np.float32)
 
 
 def _anchor_keyframes(demo, substitution: Substitution, keyframes: np.ndarray,

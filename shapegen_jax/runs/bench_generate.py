@@ -75,7 +75,7 @@ def compare_samplers(demo, plugged, object_name, index, config: GenerateConfig,
     """Time (ms per frame) and coverage (mm) of every sampling method on the same
     composited, cropped frames of one episode."""
     sub = next(substitutions(demo, plugged, object_name, [index], [1.0]))
-    plan = plan_episode(demo, sub)
+    plan = plan_episode(demo, sub, config)
     frames = SourceFrames(demo, object_name, num_frames)
     renderer = ObjectRenderer(sub.mesh, demo.camera.intrinsics, demo.camera.width,
                               demo.camera.height, config.render_max_faces)
