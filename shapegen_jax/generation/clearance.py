@@ -38,6 +38,10 @@ _WIDTH_STEP = 1e-4
 # Surface points farther than this from the EE origin (m) cannot meet a finger of a
 # gripper up to 0.15 m across and 0.1 m long.
 _REACH = 0.12
+# Newton steps per frame: a flat contact needs one, an edge or corner a few more.
+_NEWTON_STEPS = 8
+# Frames that take Newton steps go in batches of a multiple of this (fewer compiles).
+_BATCH = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,23 +105,36 @@ def finger_clearance(action: jnp.ndarray, width: jnp.ndarray, points_b: jnp.ndar
     return jnp.minimum(side(1.0), side(-1.0))
 
 
+def _posed(points: jnp.ndarray, pose: jnp.ndarray) -> jnp.ndarray:
+    """[P, 3] by a [4, 4] pose."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
 @jax.jit
-def _pushes(actions, widths, object_poses, points, active, start, margin, size, tip_reach):
-    """Per frame, the base-frame translation [L, 3] that brings finger_clearance up to
-    margin from `start` [L, 3] where active [L] is 1: Newton steps along the
-    clearance's gradient (the box normal at the nearest surface point), a fixed number.
-    object_poses: [L, 4, 4] S_j -> base; points: [P, 3] S_j's frame."""
-    def one(action, width, pose, on, delta):
-        points_b = points @ pose[:3, :3].T + pose[:3, 3]
+def _clearances(actions, widths, object_poses, points, size, tip_reach):
+    """finger_clearance per frame [F]; object_poses: [F, 4, 4] S_j -> base; points:
+    [P, 3] S_j's frame."""
+    def one(action, width, pose):
+        return finger_clearance(action, width, _posed(points, pose), size, tip_reach)
+    return jax.vmap(one)(actions, widths, object_poses)
+
+
+@jax.jit
+def _pushes(actions, widths, object_poses, points, start, margin, size, tip_reach):
+    """Per frame, the base-frame translation [F, 3] that brings finger_clearance up to
+    margin from `start` [F, 3]: Newton steps along the clearance's gradient (the box
+    normal at the nearest surface point), a fixed number of them."""
+    def one(action, width, pose, delta):
+        points_b = _posed(points, pose)
         def clearance(d):
             return finger_clearance(action.at[:3, 3].add(d), width, points_b, size,
                                     tip_reach)
         def step(_, d):
             value, grad = jax.value_and_grad(clearance)(d)
             norm2 = jnp.maximum(grad @ grad, 1e-12)
-            return d + on * jnp.maximum(margin - value, 0.0) * grad / norm2
-        return jax.lax.fori_loop(0, 12, step, delta)
-    return jax.vmap(one)(actions, widths, object_poses, active, start)
+            return d + jnp.maximum(margin - value, 0.0) * grad / norm2
+        return jax.lax.fori_loop(0, _NEWTON_STEPS, step, delta)
+    return jax.vmap(one)(actions, widths, object_poses, start)
 
 
 def _smoothed(push: np.ndarray, sigma: float = 2.0) -> np.ndarray:
@@ -140,22 +157,40 @@ def approach_push(actions: np.ndarray, widths: np.ndarray, object_poses: np.ndar
     get 0, and the push fades linearly to 0 over the `fade` frames before it, so the
     fingers close where gripper action correction put them. Pushes are made, smoothed
     over frames, then made again from the smoothed ones (smoothing alone would shave
-    the peaks). All L frames go through one jitted call (compiled once per L and P)."""
-    length = len(actions)
+    the peaks). One jitted pass measures every approach frame; only the frames closer
+    than margin (and, the second time, those the smoothing moved) take Newton steps,
+    in batches padded to a multiple of _BATCH so that few shapes compile."""
+    push = np.zeros((len(actions), 3), np.float32)
     if window <= 0 or margin <= 0:
-        return np.zeros((length, 3), np.float32)
-    frames = np.arange(length)
+        return push
+    frames = np.arange(window)
     ramp = np.clip((window - frames) / max(fade, 1), 0.0, 1.0)[:, None]
-    ramp[frames >= window] = 0.0
-    args = (jnp.asarray(actions, jnp.float32), jnp.asarray(widths, jnp.float32),
-            jnp.asarray(object_poses, jnp.float32), jnp.asarray(points, jnp.float32),
-            jnp.asarray((frames < window).astype(np.float32)))
-    consts = (jnp.float32(margin), jnp.asarray(fingers.size, jnp.float32),
-              jnp.float32(fingers.tip_reach))
-    first = np.asarray(_pushes(*args, jnp.zeros((length, 3), jnp.float32), *consts))
+    actions = np.asarray(actions[:window], np.float32)
+    widths = np.asarray(widths[:window], np.float32)
+    object_poses = np.asarray(object_poses[:window], np.float32)
+    size, reach = jnp.asarray(fingers.size, jnp.float32), jnp.float32(fingers.tip_reach)
+    points = jnp.asarray(points, jnp.float32)
+    before = np.asarray(_clearances(jnp.asarray(actions), jnp.asarray(widths),
+                                    jnp.asarray(object_poses), points, size, reach))
+    close = before < margin
+    if not close.any():
+        return push
+
+    def solve(which: np.ndarray, start: np.ndarray) -> np.ndarray:
+        index = np.nonzero(which)[0]
+        padded = np.resize(index, -(-len(index) // _BATCH) * _BATCH)
+        out = start.copy()
+        out[index] = np.asarray(_pushes(
+            jnp.asarray(actions[padded]), jnp.asarray(widths[padded]),
+            jnp.asarray(object_poses[padded]), points, jnp.asarray(start[padded]),
+            jnp.float32(margin), size, reach))[:len(index)]
+        return out
+
+    first = solve(close, np.zeros((window, 3), np.float32))
     start = (_smoothed(first) * ramp).astype(np.float32)
-    second = np.asarray(_pushes(*args, jnp.asarray(start), *consts))
-    return (second * ramp).astype(np.float32)
+    second = solve(close | np.any(start != 0, axis=1), start)
+    push[:window] = second * ramp
+    return push
 
 
 def surface_points(mesh: trimesh.Trimesh, actions: np.ndarray, object_poses: np.ndarray,
