@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from shapegen_jax.errors import GenerationError
+from shapegen_jax.errors import ConfigError
 from shapegen_jax.generation import clearance
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.world import scene as W
@@ -35,9 +35,13 @@ def test_finger_clearance_is_the_distance_to_the_world_finger_boxes():
     assert abs(float(got) - expected) < 1e-6
 
 
-def test_finger_geometry_rejects_bad_extents():
-    with pytest.raises(GenerationError, match="finger_size"):
-        clearance.FingerGeometry((0.02, 0.0, 0.05), 0.01)
+def test_generation_config_rejects_bad_fingers_and_clearance():
+    with pytest.raises(ConfigError, match="finger_size: .* must be 3 positive"):
+        GenerationConfig(finger_size=(0.02, 0.0, 0.05))
+    with pytest.raises(ConfigError, match="finger_size"):
+        GenerationConfig(finger_size=(0.02, 0.05))
+    with pytest.raises(ConfigError, match="approach_clearance"):
+        GenerationConfig(approach_clearance=-0.001)
 
 
 def _still(length):

@@ -29,7 +29,6 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from shapegen_jax.errors import GenerationError
 
 # Object motion above this (m, or rad) marks the lift: the source object is held.
 _LIFT_MOVE = 1e-3
@@ -56,11 +55,6 @@ class FingerGeometry:
 
     size: tuple[float, float, float]
     tip_reach: float
-
-    def __post_init__(self):
-        if len(self.size) != 3 or min(self.size) <= 0:
-            raise GenerationError(f"finger_size: {tuple(self.size)} must be 3 positive "
-                                  "extents (x, y, z) in metres")
 
 
 def approach_window(widths: np.ndarray, poses_a: np.ndarray) -> int:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from shapegen_jax.errors import ConfigError
+
 
 @dataclasses.dataclass(frozen=True)
 class GenerationConfig:
@@ -27,3 +29,11 @@ class GenerationConfig:
     finger_size: tuple[float, ...] = (0.020, 0.008, 0.050)  # the gripper's finger boxes x, y, z (m) in the EE frame (z approach, y closing); default: the embedded world's gripper.
     finger_tip_reach: float = 0.010  # m past the TCP along z that the fingertips reach.
     seed: int = 0  # seeds sampling and plugging.
+
+    def __post_init__(self):
+        if len(self.finger_size) != 3 or min(self.finger_size) <= 0:
+            raise ConfigError(f"finger_size: {tuple(self.finger_size)} must be 3 positive "
+                              "extents x, y, z in metres")
+        if not self.approach_clearance >= 0:
+            raise ConfigError(f"approach_clearance: {self.approach_clearance} m must be >= 0 "
+                              "(0 turns it off)")
