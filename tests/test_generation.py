@@ -458,6 +458,11 @@ def test_gripper_correction_moves_the_arm_pixels(hand_demo):
                                plan.offsets @ demo.camera.T_c2b[:3, :3].T, atol=1e-5)
     nogac = plan_episode(demo, sub, GenerationConfig(nogac=True))
     np.testing.assert_allclose(nogac.actions, demo.actions, atol=1e-5)
+    np.testing.assert_array_equal(nogac.pushes, 0.0)
+    # The approach clearance only adds its pushes to the paper's offsets.
+    paper = plan_episode(demo, sub, GenerationConfig(approach_clearance=0.0))
+    np.testing.assert_array_equal(paper.pushes, 0.0)
+    np.testing.assert_allclose(plan.offsets - plan.pushes, paper.offsets, atol=1e-6)
     # The arm's 3D points move by the offset: compare the centroid of the arm above the
     # mug in the source and the composite, frame 0.
     composite, points, keep = composite_all(demo, sub, plan, config)

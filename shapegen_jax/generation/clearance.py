@@ -30,7 +30,8 @@ import trimesh
 from scipy.spatial import cKDTree
 
 
-# Object motion above this (m, or rad) marks the lift: the source object is held.
+# Object motion above this (m, or about rad for a rotation matrix entry) marks the lift:
+# the source object is held.
 _LIFT_MOVE = 1e-3
 # A width change below this (m) is a plateau, not closing.
 _WIDTH_STEP = 1e-4

@@ -41,8 +41,8 @@ class EpisodePlan:
     poses: np.ndarray
     offsets: np.ndarray
     actions: np.ndarray
+    pushes: np.ndarray
     anchor_poses: np.ndarray | None = None
-    pushes: np.ndarray | None = None
 
     def objects(self, substitution: "Substitution") -> list[tuple[trimesh.Trimesh, np.ndarray]]:
         """(mesh, [L, 4, 4] poses -> camera) of every substituted object to draw."""
@@ -108,7 +108,9 @@ def plan_episode(demo, substitution: Substitution,
     alignments = alignment.interpolate_alignments(tstamps, keyframes, length)
     anchors = alignment.interpolate_alignments(tstamps, anchor_keyframes, length)
     poses_j = alignment.object_poses(poses_a, alignments, anchors)
-    if substitution.gripper_keypoint is None or annotation.gripper_keypoint is None or nogac:
+    corrected = (substitution.gripper_keypoint is not None
+                 and annotation.gripper_keypoint is not None and not nogac)
+    if not corrected:
         offsets = jnp.zeros((length, 3), jnp.float32)
     else:
         offsets = gripper.gripper_offsets(
@@ -117,7 +119,7 @@ def plan_episode(demo, substitution: Substitution,
     c2b = jnp.asarray(demo.camera.T_c2b, jnp.float32)
     actions = gripper.correct_actions(jnp.asarray(demo.actions, jnp.float32), offsets, c2b)
     pushes = np.zeros((length, 3), np.float32)
-    if config.approach_clearance > 0 and not nogac and annotation.gripper_keypoint is not None:
+    if corrected and config.approach_clearance > 0:
         pushes = _approach_pushes(demo, substitution, np.asarray(poses_a), np.asarray(poses_j),
                                   np.asarray(actions), config)
         offsets = offsets + jnp.asarray(pushes)
