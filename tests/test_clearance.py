@@ -115,3 +115,21 @@ def test_surface_points_keep_the_surface_near_the_approach():
     assert np.linalg.norm(points - [0.15, 0.15, 0.05], axis=1).max() < 0.12 + 1e-6
     again = clearance.surface_points(mesh, actions, _still(3), window=3, count=512)
     np.testing.assert_array_equal(points, again)
+
+
+def test_pushes_never_go_down():
+    """A finger under an overhang (a slab above the fingertips, its underside 1 mm into
+    the finger boxes) is not pushed down into the table: the push's z is never < 0."""
+    actions, widths, points = _descent(depth=0.0)
+    actions[:, 2, 3] = 0.03 + FINGERS.tip_reach         # fingertips 3 cm up, held
+    overhang = points + [0.0, 0.0, 0.03 + FINGERS.size[2] - 0.001]  # 1 mm below the tops
+    # The finger tops are 1 mm above the overhang's underside: the nearest way out is down.
+    top = clearance.finger_clearance(jnp.asarray(actions[0], jnp.float32),
+                                     jnp.float32(widths[0]), jnp.asarray(overhang, jnp.float32),
+                                     jnp.asarray(FINGERS.size, jnp.float32), FINGERS.tip_reach)
+    assert abs(float(top) + 0.001) < 1e-5
+    push = clearance.approach_push(actions, widths, _still(len(actions)), overhang, 0.003,
+                                   FINGERS, 25, fade=5)
+    assert np.isfinite(push).all()
+    assert push[:, 2].min() >= 0.0
+

@@ -7,8 +7,8 @@ object's surface with the source object's margins; around a thicker or larger S_
 same path can brush it (a -y fingertip 2.7 mm into a kettle handle's top, in the
 realism replays). This module finds, per approach frame, the smallest extra base-frame
 translation of the end effector that keeps both open finger boxes `margin` away from
-S_j's surface points, smooths it over frames and fades it out before the fingers close,
-so the grasp itself stays the paper's.
+S_j's surface points without going down (the table is below), smooths it over frames
+and fades it out before the fingers close, so the grasp itself stays the paper's.
 
     window = approach_window(widths, poses_a)           # the approach: frames [0, window)
     points = surface_points(mesh_j, actions_j, poses_j_b, window)          # [P, 3]
@@ -118,7 +118,10 @@ def _clearances(actions, widths, object_poses, points, size, tip_reach):
 def _pushes(actions, widths, object_poses, points, start, margin, size, tip_reach):
     """Per frame, the base-frame translation [F, 3] that brings finger_clearance up to
     margin from `start` [F, 3]: Newton steps along the clearance's gradient (the box
-    normal at the nearest surface point), a fixed number of them."""
+    normal at the nearest surface point), a fixed number of them, each projected onto
+    z >= 0. A push never goes down: the table is below (base +z is up), and S_j's
+    surface alone does not see it, so a finger under a kettle's handle was pushed into
+    the table (13 fpfh_nn serve_kettle replays, before the projection)."""
     def one(action, width, pose, delta):
         points_b = _posed(points, pose)
         def clearance(d):
@@ -127,7 +130,8 @@ def _pushes(actions, widths, object_poses, points, start, margin, size, tip_reac
         def step(_, d):
             value, grad = jax.value_and_grad(clearance)(d)
             norm2 = jnp.maximum(grad @ grad, 1e-12)
-            return d + jnp.maximum(margin - value, 0.0) * grad / norm2
+            d = d + jnp.maximum(margin - value, 0.0) * grad / norm2
+            return d.at[2].max(0.0)
         return jax.lax.fori_loop(0, _NEWTON_STEPS, step, delta)
     return jax.vmap(one)(actions, widths, object_poses, start)
 
