@@ -29,7 +29,7 @@ from shapegen_jax.geometry.raycast import ObjectRenderer
 from shapegen_jax.policy.dataset import zarr_table_margin
 from shapegen_jax.runs import generate, import_demo
 from shapegen_jax.runs.make_demo import make_demos
-from shapegen_jax.runs.policy_setup import data_key
+from shapegen_jax.runs.policy_setup import _generated_current, data_key
 from shapegen_jax.runs.workspace import Workspace, quick_config
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
@@ -529,7 +529,14 @@ def test_generate_on_an_imported_demo(tmp_path, quick_workspace):
                                                   figure=False), generate.QUICK)
     metrics = generate.run(config, workspace)
     assert metrics["episodes"] == 4 and metrics["demo"] == str(imported)
-    assert len(zarr.open(str(tmp_path / "q.zarr"), mode="r")["meta/episode_ends"][:]) == 4
+    out = tmp_path / "q.zarr"
+    assert len(zarr.open(str(out), mode="r")["meta/episode_ends"][:]) == 4
+    # The zarr records the code that made it; the policy tables take it as current only
+    # while that code is today's.
+    assert generate.recorded_generation_code(out) == generate.generation_code()
+    assert _generated_current(out, config)
+    zarr.open_group(str(out), mode="a").attrs["generation_code"] = "older code"
+    assert not _generated_current(out, config)
 
 
 # ---------------------------------------------------------------- pour_water's anchor

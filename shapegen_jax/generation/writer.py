@@ -7,7 +7,8 @@ Layout (zarr v2, blosc zstd compression):
     data/action       [T, 10]  float32    commanded pose (see below)
     meta/episode_ends [E]      int64      cumulative frame counts (DP3's ReplayBuffer)
     .zattrs           {"state_layout", "action_layout", "table_margin",
-                       "episodes": [per-episode metadata]}
+                       "episodes": [per-episode metadata]; from runs/generate.py also
+                       "generation_code", a digest of the code that made the episodes}
 
 A pose row is [x, y, z, r11, r21, r31, r12, r22, r32, width]: the end-effector position
 in the base frame (metres), the first two columns of its rotation matrix (the continuous

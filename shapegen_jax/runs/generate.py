@@ -34,6 +34,8 @@ import json
 from pathlib import Path
 import time
 
+import zarr
+
 from shapegen_jax.demo import SourceDemo, load_demo
 from shapegen_jax.errors import GenerationError, MissingInputError
 from shapegen_jax.generation.config import GenerationConfig
@@ -46,7 +48,7 @@ from shapegen_jax.library import PluggedShape, ShapeLibrary
 from shapegen_jax.runs import inputs
 from shapegen_jax.runs.workspace import Workspace, save_config
 from shapegen_jax.utils import distributed
-from shapegen_jax.utils.cache import content_key
+from shapegen_jax.utils.cache import code_digest, content_key
 from shapegen_jax.utils.config_flags import save_json, to_dict
 from shapegen_jax.utils.distributed import ProcessGroup
 
@@ -185,16 +187,35 @@ def plug_job(job: SourceJob, config: GenerateConfig, workspace: Workspace,
     job.anchor = anchor_source(job.demo, job.object_name, config, workspace, progress)
 
 
+# The modules whose code decides an episode, with all they import from the package (the
+# library and the warps' training among them): generation_code() keys what was written.
+GENERATION_MODULES = ("shapegen_jax.generation.episodes", "shapegen_jax.generation.writer")
+
+
+def generation_code() -> str:
+    """A digest of GENERATION_MODULES' code, recorded in a merged zarr's .zattrs
+    ("generation_code"), so that a zarr made by other code is not taken as current."""
+    return code_digest(*GENERATION_MODULES)
+
+
+def recorded_generation_code(path: Path) -> str | None:
+    """The generation_code the zarr at `path` records (None: no zarr, or none recorded)."""
+    if not (path / ".zgroup").is_file():
+        return None
+    return zarr.open_group(str(path), mode="r").attrs.get("generation_code")
+
+
 def run_fingerprint(config: GenerateConfig, jobs: list[SourceJob]) -> str:
-    """What decides the episodes: every generation setting, each demo's annotation and
-    each library's manifest (a rebuilt library is another run)."""
+    """What decides the episodes: every generation setting, each demo's annotation, each
+    library's manifest (a rebuilt library is another run) and the generation code (a
+    parts folder left by other code is not finished with this one)."""
     settings = {k: v for k, v in to_dict(config).items()
                 if k not in ("out_dir", "figure", "append", "plug_cache", "share")}
     texts = []
     for job in jobs:
         texts += [(Path(job.root) / "annotation.json").read_bytes(),
                   (job.library_dir / "manifest.json").read_bytes()]
-    return content_key(settings, texts)
+    return content_key(settings, texts, generation_code())
 
 
 def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bool = True,
@@ -266,7 +287,12 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
     shares = [json.loads(p.read_text())
               for p in sorted(dataset.parts.glob(f"{STATS_PREFIX}*.json"))]
     t_merge = time.perf_counter()
+    before = recorded_generation_code(zarr_path) if config.append else None
     merged = dataset.merge(append=config.append)
+    code = generation_code()
+    # Appended to episodes of other code, the zarr is of no one code.
+    zarr.open_group(str(zarr_path), mode="a").attrs["generation_code"] = (
+        code if before in (None, code) else "mixed")
     seconds_merge = time.perf_counter() - t_merge
     return _write_metrics(config, workspace, jobs, zarr_path, merged, shares, seconds_merge,
                           num)

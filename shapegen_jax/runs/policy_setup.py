@@ -14,7 +14,7 @@ demos alone go through the same observation processing into
 generated/policy_<task>_source (generation/source.py). "source" trains on the latter,
 "shapegen" (or an ablation) on it plus every generated zarr of its variant.
 
-Resuming. A zarr is remade when its recorded settings differ. A policy folder is
+Resuming. A zarr is remade when its recorded settings or generation code differ. A policy folder is
 reused when its policy.json records this fit config, these zarrs and their content
 (data_key; fields the record lacks count as their defaults); otherwise the task's
 population is trained again (from its orbax checkpoint if one of the same run exists).
@@ -132,9 +132,11 @@ def _generated_current(path: Path, request: generate.GenerateConfig) -> bool:
     """Whether the zarr at `path` was written by generate.run with `request` (its
     results' config.json records every field but one: save_config writes the run's
     Workspace over GenerationConfig.workspace, the workspace box, which is a default
-    here). Comparing that key too made every table run regenerate every zarr."""
+    here; comparing that key too made every table run regenerate every zarr) and by
+    today's generation code (the zarr's .zattrs record it)."""
     recorded = Path(request.out_dir) / "config.json"
-    if not (path / ".zgroup").is_file() or not recorded.is_file():
+    if (generate.recorded_generation_code(path) != generate.generation_code()
+            or not recorded.is_file()):
         return False
     fields = json.loads(recorded.read_text())
     wanted = json.loads(json.dumps(to_dict(request)))
