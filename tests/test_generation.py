@@ -1,5 +1,6 @@
 """Function-aware generation: alignment, action correction, compositing, sampling, zarr."""
 
+import dataclasses
 import json
 from pathlib import Path
 import subprocess
@@ -22,6 +23,7 @@ from shapegen_jax.generation import (EpisodeWriter, align_rigid, align_simple,
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import SourceFrames, composite_chunks
 from shapegen_jax.generation.planning import plan_episode
+from shapegen_jax.generation.shards import episode_count
 from shapegen_jax.generation.source import write_source_zarr
 from shapegen_jax.generation.substitution import Substitution, attach_anchor, mapped_point_sets
 from shapegen_jax.geometry import se3
@@ -537,6 +539,9 @@ def test_generate_on_an_imported_demo(tmp_path, quick_workspace):
     assert _generated_current(out, config)
     zarr.open_group(str(out), mode="a").attrs["generation_code"] = "older code"
     assert not _generated_current(out, config)
+    # Episodes of today's code appended to those of older code: the zarr is of no one code.
+    generate.run(dataclasses.replace(config, append=True), workspace)
+    assert episode_count(out) == 8 and generate.recorded_generation_code(out) == "mixed"
 
 
 # ---------------------------------------------------------------- pour_water's anchor

@@ -287,12 +287,13 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
     shares = [json.loads(p.read_text())
               for p in sorted(dataset.parts.glob(f"{STATS_PREFIX}*.json"))]
     t_merge = time.perf_counter()
-    before = recorded_generation_code(zarr_path) if config.append else None
-    merged = dataset.merge(append=config.append)
     code = generation_code()
-    # Appended to episodes of other code, the zarr is of no one code.
+    # Appended to episodes of other (or unrecorded) code, the zarr is of no one code.
+    before = (recorded_generation_code(zarr_path) if config.append and episode_count(zarr_path)
+              else code)
+    merged = dataset.merge(append=config.append)
     zarr.open_group(str(zarr_path), mode="a").attrs["generation_code"] = (
-        code if before in (None, code) else "mixed")
+        code if before == code else "mixed")
     seconds_merge = time.perf_counter() - t_merge
     return _write_metrics(config, workspace, jobs, zarr_path, merged, shares, seconds_merge,
                           num)
