@@ -14,10 +14,11 @@ demos alone go through the same observation processing into
 generated/policy_<task>_source (generation/source.py). "source" trains on the latter,
 "shapegen" (or an ablation) on it plus every generated zarr of its variant.
 
-Resuming. A zarr is remade when its recorded settings or generation code differ. A policy folder is
-reused when its policy.json records this fit config, these zarrs and their content
-(data_key; fields the record lacks count as their defaults); otherwise the task's
-population is trained again (from its orbax checkpoint if one of the same run exists).
+Resuming. A zarr is remade when its recorded settings or generation code differ. A
+policy folder is reused when its policy.json records this fit config, these zarrs and
+their content (data_key; fields the record lacks count as their defaults); otherwise the
+task's population is trained again (from its orbax checkpoint if one of the same run
+exists).
 The folder is per table, task, policy and seed, and per setting: policies trained with
 the tables' own fit, observation and inference steps live in <policy>/seed_<s>, those
 trained with any other in <policy>@<key>/seed_<s> (`setting_suffix`), so a scratch run
