@@ -266,6 +266,34 @@ def test_training_draws_every_sampling_of_a_frame():
     assert used == {0, 1, 2}
 
 
+def test_shift_augment_moves_the_scene_and_keeps_the_targets():
+    """PolicyFitConfig.shift_augment: every window's points and normalised state position
+    move by one horizontal shift (within the bound, z never), the other state columns
+    and the relative targets stay; off, the batch is the one drawn without it."""
+    data = dataclasses.replace(tiny_data(0), shift_basis=np.concatenate(
+        [np.eye(3), np.diag([2.0, 4.0, 8.0]), np.zeros((3, 7))], 1).astype(np.float32))
+    row = {name: value[0] for name, value in stack_population([data]).items()}
+    plain = jax.jit(policy_objective(TINY_FIT, 16, 10).sample)(row, jax.random.PRNGKey(0), 3)
+    moved = jax.jit(policy_objective(dataclasses.replace(TINY_FIT, shift_augment=0.02), 16,
+                                     10).sample)(row, jax.random.PRNGKey(0), 3)
+    shift = np.asarray(moved["points"] - plain["points"])              # [B, To, N, 3]
+    np.testing.assert_allclose(shift, np.broadcast_to(shift[:, :1, :1], shift.shape),
+                               atol=1e-6)                              # one per window
+    assert np.all(np.abs(shift[..., :2]) <= 0.02 + 1e-6) and np.all(shift[..., 2] == 0)
+    assert np.abs(shift[:, 0, 0, :2]).max() > 1e-3
+    state = np.asarray(moved["state"] - plain["state"])
+    np.testing.assert_allclose(state[..., :3], shift[:, :, 0] * [2.0, 4.0, 8.0], atol=1e-5)
+    np.testing.assert_array_equal(state[..., 3:], 0.0)
+    for key in ("actions", "noise", "t", "dt"):
+        np.testing.assert_array_equal(moved[key], plain[key])
+    # Off: the batch of a fit without the option, whatever the basis.
+    without = jax.jit(policy_objective(TINY_FIT, 16, 10).sample)(
+        {**row, "shift_basis": np.zeros_like(row["shift_basis"])}, jax.random.PRNGKey(0), 3)
+    np.testing.assert_array_equal(without["points"], plain["points"])
+    with pytest.raises(ConfigError, match="shift_augment: needs action_frame relative"):
+        dataclasses.replace(TINY_FIT, shift_augment=0.02, action_frame="absolute")
+
+
 def test_samplings_are_the_frames_own_clouds(tmp_path):
     """ObservationConfig.samplings: the first sampling is the one a single-sampling load
     makes; the others are other FPS cuts of the same stored cloud (every point one of

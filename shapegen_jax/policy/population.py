@@ -54,9 +54,11 @@ class Member:
         return int(self.train_ends[-1])
 
 
-def prepared(member: Member, fit: PolicyFitConfig
+def prepared(member: Member, fit: PolicyFitConfig, points_frame: str = "base"
              ) -> tuple[PolicyData, LinearNormalizer, LinearNormalizer]:
-    """(the member's normalised PolicyData, its state normaliser, its action normaliser)."""
+    """(the member's normalised PolicyData, its state normaliser, its action normaliser);
+    points_frame: the observation's (ObservationConfig), which decides whether a scene
+    shift moves the points."""
     episodes, frames, ends = member.episodes, member.train_frames, member.train_ends
     state, action = episodes.state[:frames], episodes.action[:frames]
     points = episodes.samplings[:, :frames]
@@ -70,8 +72,13 @@ def prepared(member: Member, fit: PolicyFitConfig
     chunks = action_chunks(action, state, windows, fit.obs_horizon, fit.action_frame)
     state_norm = LinearNormalizer.fit(state)
     action_norm = LinearNormalizer.fit(chunks, event_dims=2 if fit.slot_limits else 1)
+    basis = np.zeros((3, 3 + state.shape[1]), np.float32)
+    if points_frame == "base":  # gripper-frame points do not move with the scene
+        basis[:, :3] = np.eye(3)
+    basis[:, 3:6] = np.diag(np.broadcast_to(state_norm.scale, state.shape[1:])[:3])
     data = PolicyData(points=points, state=state_norm.normalize(state),
-                      windows=windows, chunks=action_norm.normalize(chunks))
+                      windows=windows, chunks=action_norm.normalize(chunks),
+                      shift_basis=basis)
     return data, state_norm, action_norm
 
 
@@ -121,7 +128,7 @@ def train_population(members: Sequence[Member], fit: PolicyFitConfig,
                      names: list[str] | None = None, on_chunk: OnChunk | None = None
                      ) -> tuple[list[Policy], TrainResult]:
     """Trains every member at once; returns (their EMA policies, the loop's result)."""
-    prepared_members = [prepared(m, fit) for m in members]
+    prepared_members = [prepared(m, fit, observation.points_frame) for m in members]
     result = fit_policies([p[0] for p in prepared_members], fit, [m.seed for m in members],
                           checkpoint_dir=checkpoint_dir, progress=progress, names=names,
                           on_chunk=on_chunk)

@@ -68,6 +68,7 @@ class PolicyFitConfig:
     slot_limits: bool = False  # action normaliser limits per chunk slot, not only per dimension (policy/normalizer.py).
     width_driver_band: float = 0.0  # m: train on the widths the rollouts' gripper driver with this band executes (policy/gripper.py; set it to the rollouts' gripper_deadband); 0: the recorded widths.
     idle_tolerance: float = 0.0  # drop the frames whose action row equals their state row to this (m and rotation-column units): the expert's holds, which no window can tell apart (policy/population.py); 0: keep every frame.
+    shift_augment: float = 0.0  # m: each training window's scene (its points and the state's position) moved by up to this along x and y, uniform; relative chunks are unchanged by it, so the label stays (PolicyData.shift_basis); 0: off.
     model: PolicyModelConfig = PolicyModelConfig()  # the network.
 
     def __post_init__(self):
@@ -84,6 +85,11 @@ class PolicyFitConfig:
             raise ConfigError(f"width_driver_band: must be >= 0, got {self.width_driver_band}")
         if self.idle_tolerance < 0:
             raise ConfigError(f"idle_tolerance: must be >= 0, got {self.idle_tolerance}")
+        if self.shift_augment < 0:
+            raise ConfigError(f"shift_augment: must be >= 0, got {self.shift_augment}")
+        if self.shift_augment > 0 and self.action_frame != "relative":
+            raise ConfigError("shift_augment: needs action_frame relative (absolute targets "
+                              "would have to move with the scene)")
         if self.batch_size < 2:
             raise ConfigError(f"batch_size: must be >= 2, got {self.batch_size}")
 
@@ -171,7 +177,17 @@ def policy_objective(config: PolicyFitConfig, num_points: int, state_dim: int) -
             observed = points[which, obs]
         else:
             observed = points[0][obs]
-        return {"points": observed, "state": data["state"][obs],
+        state = data["state"][obs]
+        if config.shift_augment > 0:
+            # The whole scene moved on the table: the points and the state's position
+            # (normalised), not the relative targets.
+            shift = jax.random.uniform(jax.random.fold_in(key, 2), (B, 2),
+                                       minval=-config.shift_augment,
+                                       maxval=config.shift_augment)
+            move = jnp.pad(shift, ((0, 0), (0, 1))) @ data["shift_basis"]  # [B, 3 + S]
+            observed = observed + move[:, None, None, :3]
+            state = state + move[:, None, 3:]
+        return {"points": observed, "state": state,
                 "actions": data["chunks"][pick],
                 "noise": rng.normal(k_noise, (B, Tp, A)),
                 "t": jnp.concatenate([flow_t, consistency_t]).astype(jnp.float32),
@@ -218,12 +234,17 @@ class PolicyData:
       windows: [W, Tp] int32 frame indices (dataset.window_indices).
       chunks: [W, Tp, A] float32 each window's action targets (dataset.action_chunks),
         normalised.
+      shift_basis: [3, 3 + S] float32, how a shift of the scene (m, base frame) moves the
+        points (the first 3 columns: the identity for base-frame points, zero for
+        gripper-frame ones) and the normalised state (its position's scales); None:
+        zeros (PolicyFitConfig.shift_augment needs it).
     """
 
     points: np.ndarray
     state: np.ndarray
     windows: np.ndarray
     chunks: np.ndarray
+    shift_basis: np.ndarray | None = None
 
 
 def stack_population(data: Sequence[PolicyData]) -> dict[str, np.ndarray]:
@@ -242,6 +263,9 @@ def stack_population(data: Sequence[PolicyData]) -> dict[str, np.ndarray]:
             "state": np.stack([pad(d.state, frames) for d in data]),
             "windows": np.stack([pad(d.windows, windows) for d in data]),
             "chunks": np.stack([pad(d.chunks, windows) for d in data]),
+            "shift_basis": np.stack([np.zeros((3, 3 + d.state.shape[1]), np.float32)
+                                     if d.shift_basis is None else d.shift_basis
+                                     for d in data]),
             "num_windows": np.array([len(d.windows) for d in data], np.int32)}
 
 
