@@ -75,7 +75,7 @@ def prepared(member: Member, fit: PolicyFitConfig, points_frame: str = "base"
     basis = np.zeros((3, 3 + state.shape[1]), np.float32)
     if points_frame == "base":  # gripper-frame points do not move with the scene
         basis[:, :3] = np.eye(3)
-    basis[:, 3:6] = np.diag(np.broadcast_to(state_norm.scale, state.shape[1:])[:3])
+    basis[:, 3:6] = np.diag(state_norm.scale[:3])  # the pose row starts with x, y, z
     data = PolicyData(points=points, state=state_norm.normalize(state),
                       windows=windows, chunks=action_norm.normalize(chunks),
                       shift_basis=basis)
