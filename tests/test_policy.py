@@ -174,8 +174,9 @@ def test_sample_prediction_is_the_velocity_that_reaches_it():
     data = stack_population([tiny_data(0)])
     row = {name: value[0] for name, value in data.items()}
     batch = jax.jit(objective.sample)(row, jax.random.PRNGKey(0), 0)
-    fresh = objective.init(jax.random.PRNGKey(1))
-    total, _ = objective.loss(fresh, batch, 0)
+    # Jitted: run eagerly, the model and its loss dispatch (and compile) op by op.
+    fresh = jax.jit(objective.init)(jax.random.PRNGKey(1))
+    total, _ = jax.jit(objective.loss)(fresh, batch, 0)
     # Fresh, it predicts x1 = 0: the loss is the mean square of the chunks.
     np.testing.assert_allclose(total, jnp.mean(batch["actions"] ** 2), rtol=1e-5)
     with pytest.raises(ConfigError, match="prediction: unknown 'noise'"):

@@ -53,18 +53,20 @@ def test_sdf_model_shapes_and_spatial_gradient(kind):
     model = make_sdf_model(SDFModelConfig(kind=kind, num_levels=4, log2_table_size=10,
                                           hidden_dim=16, num_frequencies=4))
     points = jax.random.uniform(jax.random.PRNGKey(0), (7, 3))
-    params = model.init(jax.random.PRNGKey(1), points)
-    assert model.apply(params, points).shape == (7,)
-    grad = jax.vmap(jax.grad(lambda p: model.apply(params, p[None])[0]))(points)
+    # Jitted: eagerly, every op of the model would dispatch and compile on its own.
+    params = jax.jit(model.init)(jax.random.PRNGKey(1), points)
+    assert jax.jit(model.apply)(params, points).shape == (7,)
+    grad = jax.jit(jax.vmap(jax.grad(lambda p: model.apply(params, p[None])[0])))(points)
     assert grad.shape == (7, 3) and np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_sdf_grows_by_distance_outside_domain():
     model = make_sdf_model(TINY_MODEL)
-    params = model.init(jax.random.PRNGKey(1), jnp.zeros((1, 3)))
+    params = jax.jit(model.init)(jax.random.PRNGKey(1), jnp.zeros((1, 3)))
     inside = jnp.array([[1.05, 0.5, 0.5]])
     outside = jnp.array([[1.35, 0.5, 0.5]])
-    diff = model.apply(params, outside) - model.apply(params, inside)
+    apply = jax.jit(model.apply)
+    diff = apply(params, outside) - apply(params, inside)
     np.testing.assert_allclose(np.asarray(diff), 0.3, atol=1e-5)
 
 

@@ -29,7 +29,11 @@ from shapegen_jax.world import predicates as P
 from shapegen_jax.world import scene as W
 
 ROOT = Path(__file__).resolve().parents[1]
-QUICK_TASKS = ["hang_mug", "pour_water"]
+# The scripts' --quick runs a mug and a kettle task; the tests run the mug task alone
+# (the kettle library, its eval library and pour_water's replays are a third of the
+# quick runs' time; generation and replay on pour_water are tested in test_generation
+# and test_replay).
+QUICK_TASKS = ["hang_mug"]
 
 
 def test_infeasible_names_the_handle_hole_and_the_top_handle():
@@ -100,14 +104,15 @@ def run_script(workspace, name, *args, timeout=600):
 
 
 def test_table_realism_and_ablation_quick(workspace):
-    out = run_script(workspace, "table_realism.py", "--quick", "--out_dir", "realism")
+    out = run_script(workspace, "table_realism.py", "--quick", "--eval_tasks=hang_mug",
+                     "--out_dir", "realism")
     realism = json.loads((workspace / "realism" / "metrics.json").read_text())
     assert sorted(realism["tasks"]) == sorted(QUICK_TASKS)
     for task in QUICK_TASKS:
         for variant in ("shapegen", "source"):
             assert realism["tasks"][task][variant]["total"] == 1
-    assert realism["total"]["shapegen"]["total"] == 2
-    failed = 2 - realism["total"]["shapegen"]["success"]
+    assert realism["total"]["shapegen"]["total"] == len(QUICK_TASKS)
+    failed = len(QUICK_TASKS) - realism["total"]["shapegen"]["success"]
     assert sum(realism["failure_reasons"]["shapegen"].values()) == failed
     assert set(realism["failure_reasons"]["shapegen"]) <= set(P.REASONS)
     assert [f["task"] for f in realism["failures"]] == [
@@ -137,11 +142,12 @@ def test_table_realism_and_ablation_quick(workspace):
     assert len(record["sources"]) == 1 and "realism" in record["sources"][0]
     assert (workspace / "realism" / "policy.png").is_file()
 
-    run_script(workspace, "table_ablation.py", "--quick", "--out_dir", "ablation")
+    run_script(workspace, "table_ablation.py", "--quick", "--eval_tasks=hang_mug",
+               "--out_dir", "ablation")
     ablation = json.loads((workspace / "ablation" / "metrics.json").read_text())
     assert sorted(ablation["variants"]) == sorted(ep.VARIANTS)
     for name, cell in ablation["variants"].items():
-        assert cell["total"] == 2, name
+        assert cell["total"] == len(QUICK_TASKS), name
         assert sum(ablation["per_task"][name][t]["success"]
                    for t in QUICK_TASKS) == cell["success"]
     # The ablation's full and source rows are the realism run's replays (shared cache).
