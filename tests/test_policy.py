@@ -341,9 +341,17 @@ def test_inference_shapes_and_units():
                     state_normalizer=LinearNormalizer.fit(actions),
                     action_normalizer=LinearNormalizer.fit(actions), obs_horizon=2,
                     horizon=4, n_action_steps=2, num_points=16)
-    chunk = predict_chunks(policy, data[0].points[0][None, :2].repeat(3, 0),
-                           actions[None, :2].repeat(3, 0), jax.random.PRNGKey(0))
+    points, state = data[0].points[0][None, :2].repeat(3, 0), actions[None, :2].repeat(3, 0)
+    chunk = predict_chunks(policy, points, state, jax.random.PRNGKey(0))
     assert chunk.shape == (3, 4, 10) and np.all(np.isfinite(chunk))
+    # The starting noise: another key gives another chunk; at inference_noise 0 the chunk
+    # is the one from x0 = 0 whatever the key, the same for every row of equal inputs.
+    assert not np.allclose(chunk, predict_chunks(policy, points, state, jax.random.PRNGKey(1)))
+    still = dataclasses.replace(policy, inference_noise=0.0)
+    zero = np.asarray(predict_chunks(still, points, state, jax.random.PRNGKey(0)))
+    np.testing.assert_array_equal(zero, predict_chunks(still, points, state,
+                                                       jax.random.PRNGKey(1)))
+    np.testing.assert_array_equal(zero[0], zero[2])
 
 
 def tiny_policy(num_points=16):
@@ -362,6 +370,8 @@ def test_saved_policy_round_trip_and_refusals(tmp_path):
     folder = save_policy(tmp_path / "p" / "seed_0", policy, observation, 10, 0, ["a.zarr"])
     loaded, seen = load_policy(folder)
     assert seen == observation and loaded.horizon == 4 and loaded.n_action_steps == 2
+    assert loaded.inference_noise == 1.0
+    assert load_policy(folder, inference_noise=0.0)[0].inference_noise == 0.0
     for a, b in zip(jax.tree_util.tree_leaves(policy.params),
                     jax.tree_util.tree_leaves(loaded.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

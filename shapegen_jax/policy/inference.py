@@ -5,6 +5,12 @@ noise (t = 0) to data (t = 1), on the EMA weights, then un-normalised.
 
 With dt = 1 / steps, each step is x <- x + dt v(x, t, dt): the consistency training
 makes 1-2 steps usable (ManiFlow); 10 is the released configs' choice (a flag).
+
+The start x0 is noise scaled by `inference_noise` (1: the N(0, I) the policy trained
+from). At 0 every chunk starts at the noise's mean, so the chunk is a deterministic
+function of the observation. Measured on a table policy's training frames: the chunks
+from 16 noise draws spread by 4.5 mm on average around their mean (2-12 mm by the 8th
+executed row), more than the 2 mm the world's contact rules allow (README, "Policies").
 Rotation columns come out of the network unconstrained; `rows_to_poses`
 (generation/writer.py) re-orthonormalises them (Gram-Schmidt) before a pose is used.
 """
@@ -35,6 +41,7 @@ class Policy:
       obs_horizon, horizon, n_action_steps: To, Tp and the actions executed per chunk.
       num_points: N_pol the observation must have.
       inference_steps: Euler steps per chunk.
+      inference_noise: the scale of the starting noise x0 (1: as trained; 0: x0 = 0).
       action_frame: "absolute", or "relative": chunks are offsets from the state of
         the current (last observed) frame (policy/dataset.py).
     """
@@ -49,6 +56,7 @@ class Policy:
     num_points: int
     inference_steps: int = 2
     action_frame: str = "absolute"
+    inference_noise: float = 1.0
 
 
 @functools.lru_cache(maxsize=8)
@@ -74,7 +82,8 @@ def _sampler(model: PolicyModelConfig, steps: int):
 def predict_chunks(policy: Policy, points, state, key) -> jnp.ndarray:
     """points [B, To, N, 3], state [B, To, S] (raw) -> actions [B, Tp, A] (raw units,
     absolute whatever the policy's action frame)."""
-    noise = rng.normal(key, (points.shape[0], policy.horizon, policy.model.action_dim))
+    noise = policy.inference_noise * rng.normal(
+        key, (points.shape[0], policy.horizon, policy.model.action_dim))
     normalized = policy.state_normalizer.normalize(jnp.asarray(state, jnp.float32))
     x = _sampler(policy.model, policy.inference_steps)(
         policy.params, noise, jnp.asarray(points, jnp.float32), normalized)

@@ -76,8 +76,10 @@ def policy_record(folder: Path) -> dict:
 
 
 def load_policy(folder: Path, inference_steps: int | None = None,
-                expect: ObservationConfig | None = None) -> tuple[Policy, ObservationConfig]:
-    """(the Policy, its observation config) from a folder save_policy wrote.
+                expect: ObservationConfig | None = None, inference_noise: float = 1.0
+                ) -> tuple[Policy, ObservationConfig]:
+    """(the Policy, its observation config) from a folder save_policy wrote, acting
+    with `inference_steps` (None: the record's) from noise scaled by `inference_noise`.
     DatasetError for a missing or foreign folder, params that do not fit the model
     config, or an observation config other than `expect`."""
     folder = Path(folder)
@@ -121,5 +123,5 @@ def load_policy(folder: Path, inference_steps: int | None = None,
                     obs_horizon=To, horizon=Tp, n_action_steps=int(record["n_action_steps"]),
                     num_points=observation.num_points,
                     inference_steps=int(inference_steps or record["inference_steps"]),
-                    action_frame=action_frame)
+                    action_frame=action_frame, inference_noise=float(inference_noise))
     return policy, observation

@@ -47,6 +47,7 @@ class EvalPolicyConfig:
     scale: float = 1.0  # test objects' uniform scale.
     max_steps_factor: float = 1.5  # rollout length / source demo length.
     inference_steps: int = 0  # Euler steps per chunk; 0: the policy's own.
+    inference_noise: float = 0.0  # scale of each chunk's starting noise (policy/inference.py); 1: as trained, 0: x0 = 0, deterministic chunks.
     seed: int = 0  # sampling noise of the policies.
     gripper_deadband: float = 0.005  # m, the gripper driver (evaluation/closed_loop.py); 0: the predicted widths as they are.
     out_dir: str = ""  # "": <workdir>/results/eval_policy_<task>.
@@ -89,7 +90,8 @@ def run(config: EvalPolicyConfig, workspace: Workspace = Workspace(),
     out = config.results_dir(workspace)
     figure_clouds = None
     for folder in folders:
-        policy, observation = load_policy(folder, config.inference_steps or None)
+        policy, observation = load_policy(folder, config.inference_steps or None,
+                                          inference_noise=config.inference_noise)
         entry, observed = evaluate_policy(
             policy, observation, stored_generation(policy_record(folder)), cases,
             views, [s.seed for s in shapes], [d.name for d in demos],

@@ -103,6 +103,7 @@ class PolicyDataConfig:
     observation: ObservationConfig = ObservationConfig()  # what the policies see.
     fit: PolicyFitConfig = TABLE_FIT  # their training.
     inference_steps: int = 10  # Euler steps per chunk (ManiFlow's configs; measured closer to the demos than 2 at this budget).
+    inference_noise: float = 0.0  # scale of each chunk's starting noise in the rollouts (policy/inference.py); 1: as trained, 0: x0 = 0, deterministic chunks.
     gripper_deadband: float = 0.005  # m, the rollouts' gripper driver (evaluation/closed_loop.py); 0: raw widths.
 
     def __post_init__(self):
@@ -318,21 +319,22 @@ def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
 
 def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_names:
                       Sequence, cache_file: Path, seed: int = 0,
-                      gripper_deadband: float = 0.0) -> dict:
+                      gripper_deadband: float = 0.0, inference_noise: float = 1.0) -> dict:
     """evaluate_policy's entry for the policy in `folder` on a cell, from cache_file
-    when it was judged for this policy record, cell and gripper driver, by this closed
+    when it was judged for this policy record, cell, gripper driver and starting noise
+    (inference_noise), by this closed
     loop's code (evaluation/closed_loop.py and all it imports: a changed driver or
     world rule judges the cell again instead of reprinting the old verdicts)."""
     record = policy_record(folder)
     key = content_key(json.dumps(record, sort_keys=True),
                       [str(s) for s in shape_names], [str(d) for d in layout_names],
                       [c.max_steps for c in cases], seed, float(gripper_deadband),
-                      code_digest(CLOSED_LOOP_MODULE))
+                      code_digest(CLOSED_LOOP_MODULE), float(inference_noise))
     if cache_file.is_file():
         cached = json.loads(cache_file.read_text())
         if cached.get("key") == key:
             return cached["entry"]
-    policy, observation = load_policy(folder)
+    policy, observation = load_policy(folder, inference_noise=inference_noise)
     entry, _ = evaluate_policy(policy, observation, stored_generation(record), cases, views,
                                shape_names, layout_names, jax.random.PRNGKey(seed),
                                gripper_deadband=gripper_deadband)
@@ -353,7 +355,8 @@ def evaluated_cell(folders: dict[tuple[str, int], Path], policy: str,
     for seed in config.seeds:
         entry = cached_evaluation(folders[(policy, seed)], cases, views, shape_names,
                                   layout_names, rollouts_dir / f"{stem}_{policy}_{seed}.json",
-                                  gripper_deadband=config.gripper_deadband)
+                                  gripper_deadband=config.gripper_deadband,
+                                  inference_noise=config.inference_noise)
         entries.append(entry)
         if progress:
             print(f"{stem} {policy} seed {seed}: {entry['success']}/{entry['total']}, "

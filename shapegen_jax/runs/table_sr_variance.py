@@ -102,7 +102,8 @@ def run(config: TableSRVarianceConfig, workspace: Workspace = Workspace(),
     seed = config.policy_seed
     for policy_name in POLICIES:
         folder = folders[(policy_name, seed)]
-        policy, observation = load_policy(folder)
+        policy, observation = load_policy(folder,
+                                          inference_noise=config.policy.inference_noise)
         entry, _ = evaluate_policy(
             policy, observation, stored_generation(policy_record(folder)), resets,
             views * config.repeats, list(range(config.repeats)), [f"{s}/{d}" for s, d in positions],
