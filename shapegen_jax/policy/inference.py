@@ -9,8 +9,9 @@ makes 1-2 steps usable (ManiFlow); 10 is the released configs' choice (a flag).
 The start x0 is noise scaled by `inference_noise` (1: the N(0, I) the policy trained
 from). At 0 every chunk starts at the noise's mean, so the chunk is a deterministic
 function of the observation. Measured on a table policy's training frames: the chunks
-from 16 noise draws spread by 4.5 mm on average around their mean (2-12 mm by the 8th
+from 16 noise draws spread by 4.5 mm on average around their mean (1.7-14 mm by the 8th
 executed row), more than the 2 mm the world's contact rules allow (README, "Policies").
+
 Rotation columns come out of the network unconstrained; `rows_to_poses`
 (generation/writer.py) re-orthonormalises them (Gram-Schmidt) before a pose is used.
 """

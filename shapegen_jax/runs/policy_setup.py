@@ -322,9 +322,9 @@ def cached_evaluation(folder: Path, cases, views, shape_names: Sequence, layout_
                       gripper_deadband: float = 0.0, inference_noise: float = 1.0) -> dict:
     """evaluate_policy's entry for the policy in `folder` on a cell, from cache_file
     when it was judged for this policy record, cell, gripper driver and starting noise
-    (inference_noise), by this closed
-    loop's code (evaluation/closed_loop.py and all it imports: a changed driver or
-    world rule judges the cell again instead of reprinting the old verdicts)."""
+    (inference_noise), by this closed loop's code (evaluation/closed_loop.py and all it
+    imports: a changed driver or world rule judges the cell again instead of reprinting
+    the old verdicts)."""
     record = policy_record(folder)
     key = content_key(json.dumps(record, sort_keys=True),
                       [str(s) for s in shape_names], [str(d) for d in layout_names],
