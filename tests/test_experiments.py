@@ -79,17 +79,22 @@ def test_train_library_quick(tmp_path, quick_workspace):
 def test_train_library_bad_inputs(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    cases = [((f"--mesh_dir={empty}",), "no mesh files")]
+    # (flags, message, whether the run is refused while its inputs are read, before it
+    # writes anything; the template is checked later, by the library's build)
+    cases = [((f"--mesh_dir={empty}",), "no mesh files", True),
+             (("--category=teapot",), "unknown category 'teapot'", True)]
     if SHARED_MESHES.exists():
         cases.append(((f"--mesh_dir={SHARED_MESHES / 'mug'}", "--template=nope",
-                       "--up_axis=y"), "template 'nope' is not among"))
-    for args, message in cases:
+                       "--up_axis=y"), "template 'nope' is not among", False))
+    for args, message, refused_on_reading in cases:
         result = subprocess.run([sys.executable, str(ROOT / "experiments" / "train_library.py"),
                                  "--quick", f"--out={tmp_path / 'lib'}",
                                  f"--out_dir={tmp_path / 'res'}", *args],
                                 cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert result.returncode != 0
         assert message in result.stderr and "Traceback" not in result.stderr
+        if refused_on_reading:
+            assert not (tmp_path / "res").exists(), args   # no results for a refused run
 
 
 def test_flag_defaults_are_the_configs_defaults():

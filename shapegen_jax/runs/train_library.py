@@ -111,9 +111,6 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
     process 0 saves the library and writes the results (the others return the same
     metrics without writing)."""
     out_dir = config.results_dir(workspace)
-    if process_group.is_primary:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        save_config(config, workspace, out_dir)
     if process_group.multi and not config.mesh_dir:
         # Meshing is host-side work too: each process makes its share of the procedural
         # meshes into the mesh cache, then every process reads them all back.
@@ -129,6 +126,10 @@ def run(config: TrainLibraryConfig, workspace: Workspace = Workspace(),
     if config.mesh_dir and len(records) < 2:
         raise ConfigError(f"{config.mesh_dir}: a library needs at least 2 shapes, found "
                           f"{len(records)}")
+    # Written once the inputs are read: a run refused for its inputs leaves no results.
+    if process_group.is_primary:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, workspace, out_dir)
     template = config.template or 0
     began = time.perf_counter()
     library_dir = config.library_dir(workspace)

@@ -27,5 +27,6 @@ def normal(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) -> jnp.ndarr
 def beta_one(key: jax.Array, b: float, shape: Sequence[int]) -> jnp.ndarray:
     """Beta(1, b) draws [*shape], float32: 1 - (1 - u)^(1/b) with u ~ U[0, 1), since
     Beta(1, b)'s CDF is 1 - (1 - x)^b."""
-    u = jax.random.uniform(key, (math.prod(int(s) for s in shape),))
-    return (1.0 - (1.0 - u) ** (1.0 / b)).reshape(tuple(int(s) for s in shape))
+    shape = tuple(int(s) for s in shape)
+    u = jax.random.uniform(key, (math.prod(shape),))
+    return (1.0 - (1.0 - u) ** (1.0 / b)).reshape(shape)
