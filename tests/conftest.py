@@ -1,12 +1,20 @@
 """Test-session setup: JAX's persistent compilation cache (utils/xla_cache.py), shared
 by the in-process tests and every experiment script they start, so a jitted function
-compiles once per machine, not once per test process."""
+compiles once per machine, not once per test process; and a cheaper XLA optimisation
+level for the tests' tiny configs."""
 
 import os
 
 from shapegen_jax.utils.xla_cache import cache_dir, enable_compilation_cache
 
-# Subprocesses (the experiment scripts) inherit it through the environment.
+# The tests' configs are tiny, so most of their time is XLA compiling, not running.
+# Backend optimisation level 1 (XLA's default is higher) compiles faster and runs these
+# configs no slower (measured: test_policy's population and resume tests 50 -> 37 s, the
+# 3000-step overfit 94 -> 83 s; level 0 compiles faster still but ran the overfit at 137 s).
+# Read when JAX starts its backend, which no import above does.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=1"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+# Subprocesses (the experiment scripts) inherit both through the environment.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache_dir()))
 enable_compilation_cache()
 
@@ -33,7 +41,8 @@ def run_on_four_devices(tmp_path):
     argv[2] the .npz it writes) in a subprocess whose CPU poses as 4 devices, and returns
     the loaded .npz: how a sharded fit is compared with this one-device process."""
     def run(script: str, timeout: int = 300):
-        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+        env = dict(os.environ, XLA_FLAGS=os.environ["XLA_FLAGS"]
+                   + " --xla_force_host_platform_device_count=4",
                    JAX_PLATFORMS="cpu")
         out = tmp_path / "sharded.npz"
         done = subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent),
