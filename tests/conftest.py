@@ -26,6 +26,22 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+# launch/test.sh hands whole files to the workers (--dist loadfile) in collection order.
+# The heaviest go first, so that the last file a worker gets is a short one: with the
+# files in name order a 66 s file ran last on one worker while the other had finished
+# (measured on the 2-core CPU: the two workers' test time 699 and 639 s, wall 717 s).
+# Test time per file, stop 41: 262, 213, 132, 104, 81, 68, 66 and 64 s, the rest <= 56 s.
+HEAVY_FIRST = ("test_distributed.py", "test_tables.py", "test_generation.py",
+               "test_library.py", "test_policy.py", "test_experiments.py",
+               "test_policy_overfit.py", "test_ingest.py")
+
+
+def pytest_collection_modifyitems(items):
+    """Heaviest files first (HEAVY_FIRST), the rest after in name order; the sort is
+    stable, so each file's tests keep their order."""
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
 
 @pytest.fixture(scope="session")
 def quick_workspace(tmp_path_factory):
