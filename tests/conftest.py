@@ -7,10 +7,12 @@ import os
 
 from shapegen_jax.utils.xla_cache import cache_dir, enable_compilation_cache
 
-# The tests' configs are tiny, so most of their time is XLA compiling, not running.
+# The tests' configs are tiny, so much of their time is XLA compiling, not running.
 # Backend optimisation level 1 (XLA's default is higher) compiles faster and runs these
-# configs no slower (measured: test_policy's population and resume tests 50 -> 37 s, the
-# 3000-step overfit 94 -> 83 s; level 0 compiles faster still but ran the overfit at 137 s).
+# configs no slower. Measured on the 2-core CPU, idle, cold caches: a quick
+# table_realism run 91.8 -> 83.6 s, the 3000-step overfit test 94 -> 83 s (loaded
+# machine); the whole suite 713-725 s -> 704-717 s, 20m20s -> 19m24s-19m56s of CPU.
+# Level 0 compiles a little faster still but ran the overfit test at 137 s.
 # Read when JAX starts its backend, which no import above does.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=1"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
@@ -25,22 +27,6 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-
-# launch/test.sh hands whole files to the workers (--dist loadfile) in collection order.
-# The heaviest go first, so that the last file a worker gets is a short one: with the
-# files in name order a 66 s file ran last on one worker while the other had finished
-# (measured on the 2-core CPU: the two workers' test time 699 and 639 s, wall 717 s).
-# Test time per file, stop 41: 262, 213, 132, 104, 81, 68, 66 and 64 s, the rest <= 56 s.
-HEAVY_FIRST = ("test_distributed.py", "test_tables.py", "test_generation.py",
-               "test_library.py", "test_policy.py", "test_experiments.py",
-               "test_policy_overfit.py", "test_ingest.py")
-
-
-def pytest_collection_modifyitems(items):
-    """Heaviest files first (HEAVY_FIRST), the rest after in name order; the sort is
-    stable, so each file's tests keep their order."""
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 @pytest.fixture(scope="session")
