@@ -183,6 +183,31 @@ def test_policy_checkpoints_follow_the_run(workspace):
     assert len(first) == len(second) == 1 and first != second
 
 
+def test_added_seeds_train_only_the_new_members(workspace):
+    """A table asked for one more seed trains that seed alone and keeps the current
+    policies (a member's result depends only on its data and seed:
+    test_population_equals_separate_runs)."""
+    config = quick_config(table_main.TableMainConfig(), table_main.QUICK).policy
+    space = Workspace(root=str(workspace), quick=True)
+    data = task_data(config, space, "hang_mug", progress=False)
+    first, seconds = trained_policies(config, space, "seeds_test", data, ("source",),
+                                      progress=False)
+    assert list(first) == [("source", 0)] and seconds > 0
+    kept = first[("source", 0)] / "params.msgpack"
+    before = (kept.stat().st_mtime_ns, kept.read_bytes())
+    more = dataclasses.replace(config, seeds=(0, 1))
+    second, seconds = trained_policies(more, space, "seeds_test", data, ("source",),
+                                       progress=False)
+    assert list(second) == [("source", 0), ("source", 1)] and seconds > 0
+    assert (kept.stat().st_mtime_ns, kept.read_bytes()) == before      # not trained again
+    added = json.loads((second[("source", 1)] / "policy.json").read_text())
+    assert added["seed"] == 1
+    assert (second[("source", 1)] / "params.msgpack").read_bytes() != before[1]
+    _, seconds = trained_policies(more, space, "seeds_test", data, ("source",),
+                                  progress=False)
+    assert seconds == 0.0                                              # all current
+
+
 def test_table_bad_task_is_one_line(workspace):
     result = subprocess.run([sys.executable, str(ROOT / "experiments" / "table_ablation.py"),
                              "--eval_tasks", "juggle"], cwd=workspace, capture_output=True,

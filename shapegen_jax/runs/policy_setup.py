@@ -16,9 +16,10 @@ generated/policy_<task>_source (generation/source.py). "source" trains on the la
 
 Resuming. A zarr is remade when its recorded settings or generation code differ. A
 policy folder is reused when its policy.json records this fit config, these zarrs and
-their content (data_key; fields the record lacks count as their defaults); otherwise the
-task's population is trained again (from its orbax checkpoint if one of the same run
-exists).
+their content (data_key; fields the record lacks count as their defaults). The members
+that are not current are trained as one population (from its orbax checkpoint if one of
+the same run exists); the current ones are kept. A member's result depends only on its
+data and seed (training/fit_policy.py), so seeds added to a table train only those seeds.
 The folder is per table, task, policy and seed, and per setting: policies trained with
 the tables' own fit, observation and inference steps live in <policy>/seed_<s>, those
 trained with any other in <policy>@<key>/seed_<s> (`setting_suffix`), so a scratch run
@@ -272,25 +273,27 @@ def _current(folder: Path, config: PolicyDataConfig, sources: Sequence[Path],
 def trained_policies(config: PolicyDataConfig, workspace: Workspace, table: str,
                      data: TaskData, policies: Sequence[str] = POLICIES,
                      progress: bool = True) -> tuple[dict[tuple[str, int], Path], float]:
-    """Every (policy, seed) of `policies` for data.task, trained as one population
-    unless all are current (module docstring). Returns ({(policy, seed): folder},
-    seconds of training, 0 when reused)."""
+    """Every (policy, seed) of `policies` for data.task; those not current (module
+    docstring) are trained as one population. Returns ({(policy, seed): folder}, seconds
+    of training, 0 when every one was reused)."""
     folders = {(name, seed): policy_folder(workspace, table, data.task, name, seed, config)
                for name in policies for seed in config.seeds}
     keys_of = {name: data_key(data.zarrs[name]) for name in policies}
-    if all(_current(folders[(name, seed)], config, data.zarrs[name], keys_of[name])
-           for name, seed in folders):
+    keys = [(name, seed) for name, seed in folders
+            if not _current(folders[(name, seed)], config, data.zarrs[name], keys_of[name])]
+    if not keys:
         return folders, 0.0
+    names = list(dict.fromkeys(name for name, _ in keys))
     episodes = {name: load_episodes(data.zarrs[name], config.observation,
-                                    cache_dir=workspace.cache()) for name in policies}
-    keys = list(folders)
+                                    cache_dir=workspace.cache()) for name in names}
     checkpoint_dir = None
     if config.fit.checkpoint_every:
-        # One folder per training run (its fit, data, observation and seeds), so an
+        # One folder per training run (its fit, data, observation and members), so an
         # interrupted run resumes and a changed one starts afresh; other runs' are stale.
         root = folders[keys[0]].parent.parent.with_suffix(".ckpt")
-        run = content_key(to_dict(config.fit), to_dict(config.observation), list(config.seeds),
-                          [keys_of[name] for name in policies])
+        run = content_key(to_dict(config.fit), to_dict(config.observation),
+                          [[name, seed] for name, seed in keys],
+                          [keys_of[name] for name in names])
         checkpoint_dir = root / run
         for stale in (root.iterdir() if root.is_dir() else ()):
             if stale.name == run:
