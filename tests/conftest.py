@@ -8,13 +8,16 @@ import os
 from shapegen_jax.utils.xla_cache import cache_dir, enable_compilation_cache
 
 # The tests' configs are tiny, so much of their time is XLA compiling, not running.
-# Backend optimisation level 1 (XLA's default is higher) compiles faster and runs these
-# configs no slower. Measured on the 2-core CPU, idle, cold caches: a quick
-# table_realism run 91.8 -> 83.6 s, the 3000-step overfit test 94 -> 83 s (loaded
-# machine); the whole suite 713-725 s -> 704-717 s, 20m20s -> 19m24s-19m56s of CPU.
-# Level 0 compiles a little faster still but ran the overfit test at 137 s.
+# Two compiler settings compile faster and run these configs no slower (measured on the
+# 2-core CPU, cold caches):
+# - backend optimisation level 1 (XLA's default is higher): a quick table_realism run
+#   91.8 -> 83.6 s; the suite 713-725 s -> 704-717 s. Level 0 compiles a little faster
+#   still but ran the 3000-step overfit test at 137 s against 94 s.
+# - XLA:CPU's older loop emitters instead of its fusion emitters: quick table_realism and
+#   table_ablation in one process 126 -> 89 s (167 -> 113 s of CPU), the same metrics to
+#   the last digit; the overfit test 69.7 -> 68.4 s.
 # Read when JAX starts its backend, which no import above does.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=1"
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 # Subprocesses (the experiment scripts) inherit both through the environment.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache_dir()))
