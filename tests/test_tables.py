@@ -15,13 +15,13 @@ from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation import episodes as ep
 from shapegen_jax.evaluation.heldout import PEG_ROOM, infeasible
 from shapegen_jax.evaluation.tables import text_table
-from shapegen_jax.runs import table_main, table_realism
+from shapegen_jax.runs import table_ablation, table_main, table_realism, table_sr_variance
 from shapegen_jax.runs.policy_setup import (PolicyDataConfig, policy_folder,
                                             quick_policy_config, recorded_config,
                                             setting_suffix, task_data, trained_policies)
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import PolicyFitConfig
-from shapegen_jax.utils.config_flags import to_dict
+from shapegen_jax.utils.config_flags import replace_path, to_dict
 from shapegen_jax.shapes.procedural import make_shape
 from shapegen_jax.utils.cache import code_digest, import_closure
 from shapegen_jax.world import expert as E
@@ -103,9 +103,21 @@ def run_script(workspace, name, *args, timeout=600):
     return result
 
 
+def run_quick(module, config_class, workspace, **given):
+    """module.run as `<script> --quick --workdir workspace` with the fields `given`
+    (dotted names spelt with "__") runs it, but in this process: a script's start
+    (imports, about 5 s) and the programs XLA compiled for the tests before it are
+    not paid again. The scripts' flag handling is tested by the runs that start them."""
+    given = {name.replace("__", "."): value for name, value in given.items()}
+    config = quick_config(config_class(), module.QUICK, frozenset(given))
+    for dotted, value in given.items():
+        config = replace_path(config, dotted, value)
+    return module.run(config, Workspace(root=str(workspace), quick=True))
+
+
 def test_table_realism_and_ablation_quick(workspace):
-    out = run_script(workspace, "table_realism.py", "--quick", "--eval_tasks=hang_mug",
-                     "--out_dir", "realism")
+    out = run_quick(table_realism, table_realism.TableRealismConfig, workspace,
+                    eval__tasks=("hang_mug",), out_dir=str(workspace / "realism"))
     realism = json.loads((workspace / "realism" / "metrics.json").read_text())
     assert sorted(realism["tasks"]) == sorted(QUICK_TASKS)
     for task in QUICK_TASKS:
@@ -124,7 +136,7 @@ def test_table_realism_and_ablation_quick(workspace):
     assert 0 < realism["fidelity_chamfer_mm_mean"] < realism["source_fidelity_chamfer_mm_mean"]
     assert (realism["fidelity_foreground_chamfer_mm_mean"]
             < realism["source_fidelity_foreground_chamfer_mm_mean"])
-    assert "ShapeGen" in out.stdout and (workspace / "realism" / "table.png").is_file()
+    assert "ShapeGen" in out["table"] and (workspace / "realism" / "table.png").is_file()
     assert json.loads((workspace / "realism" / "config.json").read_text())["eval"][
         "num_demos"] == 1
     # The policy columns: hang_mug's shapegen policy trained on the episode generated onto
@@ -142,8 +154,8 @@ def test_table_realism_and_ablation_quick(workspace):
     assert len(record["sources"]) == 1 and "realism" in record["sources"][0]
     assert (workspace / "realism" / "policy.png").is_file()
 
-    run_script(workspace, "table_ablation.py", "--quick", "--eval_tasks=hang_mug",
-               "--out_dir", "ablation")
+    run_quick(table_ablation, table_ablation.TableAblationConfig, workspace,
+              eval__tasks=("hang_mug",), out_dir=str(workspace / "ablation"))
     ablation = json.loads((workspace / "ablation" / "metrics.json").read_text())
     assert sorted(ablation["variants"]) == sorted(ep.VARIANTS)
     for name, cell in ablation["variants"].items():
@@ -228,11 +240,14 @@ def test_realism_policy_columns_refuse_what_the_replay_does_not_run():
         eval=ep.EvalConfig(tasks=("serve_kettle",)), policy_tasks=()))
 
 
-def test_policy_tables_quick(workspace):
+def test_policy_tables_quick(workspace, capfd):
     """table_main then table_sr_variance with --quick in one workspace: the main table's
-    cells have the promised layout, and the SR-variance run reuses its hang_mug policies
-    (no second training) and judges every repeat."""
-    run_script(workspace, "table_main.py", "--quick", "--out_dir", "main")
+    cells have the promised layout, a second run (the script, from inside the workspace,
+    --workdir "." where the first was given it spelt absolute) reuses its policies and
+    verdicts, and the SR-variance run reuses its hang_mug policies (no second training)
+    and judges every repeat."""
+    run_quick(table_main, table_main.TableMainConfig, workspace,
+              out_dir=str(workspace / "main"))
     main = json.loads((workspace / "main" / "metrics.json").read_text())
     for policy in ("source", "shapegen"):
         cell = main["tasks"]["hang_mug"][policy]
@@ -245,8 +260,10 @@ def test_policy_tables_quick(workspace):
     resumed = json.loads((workspace / "main" / "metrics.json").read_text())
     assert resumed["seconds_train_per_policy"] == main["seconds_train_per_policy"]
     assert resumed["tasks"] == main["tasks"]                 # the cells' verdicts reused
-    out = run_script(workspace, "table_sr_variance.py", "--quick", "--out_dir", "variance")
-    assert "policy:" not in out.stderr                       # no training progress bar
+    capfd.readouterr()
+    run_quick(table_sr_variance, table_sr_variance.TableSRVarianceConfig, workspace,
+              out_dir=str(workspace / "variance"))
+    assert "policy:" not in capfd.readouterr().err           # no training progress bar
     rows = json.loads((workspace / "variance" / "metrics.json").read_text())["rows"]
     for policy in ("source", "shapegen"):
         assert [p["total"] for p in rows[policy]["per_position"]] == [2]

@@ -86,8 +86,12 @@ def define_run_flags(cls, flag_values: flags.FlagValues = flags.FLAGS) -> None:
 
 def run_from_flags(cls, quick: Mapping[str, Any],
                    flag_values: flags.FlagValues = flags.FLAGS) -> tuple[Any, Workspace]:
-    """(the run's config, its Workspace) from the flags of `define_run_flags`."""
-    workspace = Workspace(root=flag_values["workdir"].value, quick=flag_values["quick"].value)
+    """(the run's config, its Workspace) from the flags of `define_run_flags`. The
+    workdir is made absolute: the runs record the paths of what they made (a policy's
+    zarrs, a zarr's output path) and reuse it when the record matches, so `--workdir .`
+    and the same folder spelt absolute must give the same paths."""
+    workspace = Workspace(root=str(Path(flag_values["workdir"].value).resolve()),
+                          quick=flag_values["quick"].value)
     config = from_flags(cls, flag_values)
     if workspace.quick:
         given = frozenset(d for d in quick if flag_values[d.replace(".", "_")].present)
