@@ -31,6 +31,9 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from shapegen_jax.runs.workspace import Workspace, quick_config  # noqa: E402
+from shapegen_jax.utils.config_flags import replace_path  # noqa: E402
+
 
 @pytest.fixture(scope="session")
 def quick_workspace(tmp_path_factory):
@@ -38,6 +41,22 @@ def quick_workspace(tmp_path_factory):
     libraries and demos that one script builds (libraries/quick, demos/quick) are
     reused by the next instead of rebuilt."""
     return tmp_path_factory.mktemp("quick_workspace")
+
+
+@pytest.fixture
+def run_quick():
+    """run_quick(module, config_class, workspace, **given) runs a run module as `<its
+    script> --quick --workdir workspace` with the config fields `given` (dotted names
+    spelt with "__") would, but in this process: a script's start (imports, about 5 s)
+    and the XLA programs compiled for the tests before it are not paid again. Returns
+    its metrics. The scripts' own flag handling is tested by the tests that start them."""
+    def run(module, config_class, workspace, **given):
+        given = {name.replace("__", "."): value for name, value in given.items()}
+        config = quick_config(config_class(), module.QUICK, frozenset(given))
+        for dotted, value in given.items():
+            config = replace_path(config, dotted, value)
+        return module.run(config, Workspace(root=str(workspace), quick=True))
+    return run
 
 
 @pytest.fixture

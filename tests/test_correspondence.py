@@ -3,8 +3,6 @@
 import dataclasses
 import json
 from pathlib import Path
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,6 +13,7 @@ from shapegen_jax.correspondence import (CPDConfig, FPFHConfig, PreparedShape, c
 from shapegen_jax.correspondence.metrics import (SUMMARY_KEYS, balanced_accuracy,
                                                  part_correct, point_errors,
                                                  shared_surface_accuracy)
+from shapegen_jax.runs import eval_correspondence
 from shapegen_jax.shapes import procedural
 from shapegen_jax.shapes.sources import from_procedural, from_trimesh
 
@@ -126,13 +125,11 @@ def test_shared_surface_accuracy_counts_a_lid_under_the_body_top():
     assert shared_surface_accuracy(truth, near[[2, 3, 2, 3]], labels=(0, 1))[1][1] == 0.0
 
 
-def test_eval_correspondence_quick_writes_metrics(tmp_path):
-    args = [sys.executable, str(ROOT / "experiments" / "eval_correspondence.py"), "--quick",
-            f"--out_dir={tmp_path}", "--categories=mug"]
-    if not SHARED_KETTLES.exists():
-        args += ["--real_kettle_mesh_dir=", "--real_mug_dirs="]
-    result = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-3000:]
+def test_eval_correspondence_quick_writes_metrics(tmp_path, run_quick, monkeypatch):
+    monkeypatch.chdir(ROOT)  # the real meshes' default folders are relative to the checkout
+    given = {} if SHARED_KETTLES.exists() else {"real__kettle_mesh_dir": "", "real__mug_dirs": ()}
+    returned = run_quick(eval_correspondence, eval_correspondence.CorrespondenceConfig,
+                         tmp_path / "work", out_dir=str(tmp_path), categories=("mug",), **given)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     names = ("shapegen", "shapegen_norefine", "uniform_scaling", "cpd", "fpfh_nn")
     assert tuple(metrics["methods"]) == names
@@ -167,4 +164,5 @@ def test_eval_correspondence_quick_writes_metrics(tmp_path):
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["categories"] == ["mug"] and config["num_sources"] == 1
     assert (tmp_path / "correspondence.png").stat().st_size > 10000
-    assert "shapegen" in result.stdout and "kp mm" in result.stdout
+    table = eval_correspondence.format_table(returned)      # what the script prints
+    assert "shapegen" in table and "kp mm" in table

@@ -21,7 +21,7 @@ from shapegen_jax.runs.policy_setup import (PolicyDataConfig, policy_folder,
                                             setting_suffix, task_data, trained_policies)
 from shapegen_jax.runs.workspace import Workspace, quick_config
 from shapegen_jax.training.fit_policy import PolicyFitConfig
-from shapegen_jax.utils.config_flags import replace_path, to_dict
+from shapegen_jax.utils.config_flags import to_dict
 from shapegen_jax.shapes.procedural import make_shape
 from shapegen_jax.utils.cache import code_digest, import_closure
 from shapegen_jax.world import expert as E
@@ -103,19 +103,7 @@ def run_script(workspace, name, *args, timeout=600):
     return result
 
 
-def run_quick(module, config_class, workspace, **given):
-    """module.run as `<script> --quick --workdir workspace` with the fields `given`
-    (dotted names spelt with "__") runs it, but in this process: a script's start
-    (imports, about 5 s) and the programs XLA compiled for the tests before it are
-    not paid again. The scripts' flag handling is tested by the runs that start them."""
-    given = {name.replace("__", "."): value for name, value in given.items()}
-    config = quick_config(config_class(), module.QUICK, frozenset(given))
-    for dotted, value in given.items():
-        config = replace_path(config, dotted, value)
-    return module.run(config, Workspace(root=str(workspace), quick=True))
-
-
-def test_table_realism_and_ablation_quick(workspace):
+def test_table_realism_and_ablation_quick(workspace, run_quick):
     out = run_quick(table_realism, table_realism.TableRealismConfig, workspace,
                     eval__tasks=("hang_mug",), out_dir=str(workspace / "realism"))
     realism = json.loads((workspace / "realism" / "metrics.json").read_text())
@@ -240,7 +228,7 @@ def test_realism_policy_columns_refuse_what_the_replay_does_not_run():
         eval=ep.EvalConfig(tasks=("serve_kettle",)), policy_tasks=()))
 
 
-def test_policy_tables_quick(workspace, capfd):
+def test_policy_tables_quick(workspace, capfd, run_quick):
     """table_main then table_sr_variance with --quick in one workspace: the main table's
     cells have the promised layout, a second run (the script, from inside the workspace,
     --workdir "." where the first was given it spelt absolute) reuses its policies and
