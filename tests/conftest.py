@@ -15,7 +15,8 @@ from shapegen_jax.utils.xla_cache import cache_dir, enable_compilation_cache
 #   still but ran the 3000-step overfit test at 137 s against 94 s.
 # - XLA:CPU's older loop emitters instead of its fusion emitters: quick table_realism and
 #   table_ablation in one process 126 -> 89 s (167 -> 113 s of CPU), the same metrics to
-#   the last digit; the overfit test 69.7 -> 68.4 s.
+#   the last digit; the overfit test 69.7 -> 68.4 s. Not for the full runs: a
+#   table-size policy population trains at 101 against 96 ms per step with it.
 # Read when JAX starts its backend, which no import above does.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
