@@ -127,7 +127,8 @@ def test_shared_surface_accuracy_counts_a_lid_under_the_body_top():
 
 def test_eval_correspondence_quick_writes_metrics(tmp_path, run_quick, monkeypatch):
     monkeypatch.chdir(ROOT)  # the real meshes' default folders are relative to the checkout
-    given = {} if SHARED_KETTLES.exists() else {"real__kettle_mesh_dir": "", "real__mug_dirs": ()}
+    given = ({} if SHARED_KETTLES.exists()
+             else {"real__kettle_mesh_dir": "", "real__mug_dirs": ()})
     returned = run_quick(eval_correspondence, eval_correspondence.CorrespondenceConfig,
                          tmp_path / "work", out_dir=str(tmp_path), categories=("mug",), **given)
     metrics = json.loads((tmp_path / "metrics.json").read_text())

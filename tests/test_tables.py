@@ -1,6 +1,7 @@
-"""The replay tables: test-object feasibility, the table layout, and both scripts end
-to end with --quick (sharing one workspace, so the ablation reuses the realism run's
-libraries, demos, plugs and replays)."""
+"""The tables: test-object feasibility, the table layout, and the runs end to end with
+--quick (in this process, as their scripts would run them; one resumed run through its
+script), sharing one workspace, so the ablation reuses the realism run's libraries,
+demos, plugs and replays."""
 
 import dataclasses
 import json

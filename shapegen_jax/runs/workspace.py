@@ -88,8 +88,8 @@ def run_from_flags(cls, quick: Mapping[str, Any],
                    flag_values: flags.FlagValues = flags.FLAGS) -> tuple[Any, Workspace]:
     """(the run's config, its Workspace) from the flags of `define_run_flags`. The
     workdir is made absolute: the runs record the paths of what they made (a policy's
-    zarrs, a zarr's output path) and reuse it when the record matches, so `--workdir .`
-    and the same folder spelt absolute must give the same paths."""
+    zarrs, a zarr's output path) and reuse it only when the record matches, so
+    `--workdir .` and the same folder spelt absolute must give the same paths."""
     workspace = Workspace(root=str(Path(flag_values["workdir"].value).resolve()),
                           quick=flag_values["quick"].value)
     config = from_flags(cls, flag_values)
