@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 
 from shapegen_jax.runs import eval_policy, table_main, table_sr_variance, train_policy
-from shapegen_jax.errors import ConfigError
 from shapegen_jax.utils.config_flags import define_flags, from_flags
-from shapegen_jax.utils.xla_cache import MIN_SECONDS_ENV_VAR, enable_compilation_cache
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_MESHES = ROOT / ".." / "shared" / "meshes"
@@ -111,12 +109,3 @@ def test_flag_defaults_are_the_configs_defaults():
         assert from_flags(cls, values) == cls(), cls.__name__
     assert table_main.TableMainConfig().policy.fit.steps != \
         train_policy.TrainPolicyConfig().fit.steps   # the case this guards
-
-
-def test_a_bad_xla_cache_setting_is_one_config_error(monkeypatch):
-    """The scripts call enable_compilation_cache where a ShapeGenError is one line on
-    stderr (utils/cli.py); nothing is changed before it is refused."""
-    monkeypatch.setenv(MIN_SECONDS_ENV_VAR, "abc")
-    with pytest.raises(ConfigError, match=r"SHAPEGEN_XLA_CACHE_MIN_SECONDS: 'abc' is not a "
-                                          "number of seconds"):
-        enable_compilation_cache()

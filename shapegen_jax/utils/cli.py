@@ -40,10 +40,10 @@ def run(main: Callable[[list[str]], None], multi_process: bool = False) -> None:
                     "scripts, train_library.py and generate.py split their work over "
                     "several")
             process_group = distributed.setup(config)
-            enable_compilation_cache()
         except ShapeGenError as error:
             print(f"{type(error).__name__}: {error}", file=sys.stderr)
             sys.exit(1)
+        enable_compilation_cache()
         try:
             result = main(argv)
         except ShapeGenError as error:
