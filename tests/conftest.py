@@ -5,8 +5,7 @@ level for the tests' tiny configs."""
 
 import os
 
-from shapegen_jax.utils.xla_cache import (MIN_SECONDS_ENV_VAR, cache_dir,
-                                          enable_compilation_cache)
+from shapegen_jax.utils.xla_cache import cache_dir, enable_compilation_cache
 
 # The tests' configs are tiny, so much of their time is XLA compiling, not running.
 # Two compiler settings compile faster and run these configs no slower (measured on the
@@ -21,11 +20,7 @@ from shapegen_jax.utils.xla_cache import (MIN_SECONDS_ENV_VAR, cache_dir,
 # Read when JAX starts its backend, which no import above does.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
-# Every compiled program goes to the disk cache, however short its compile (nearly all
-# of the tiny configs' are under the default 0.1 s), so the other xdist worker and every
-# script started reuse it.
-os.environ.setdefault(MIN_SECONDS_ENV_VAR, "0")
-# Subprocesses (the experiment scripts) inherit these through the environment.
+# Subprocesses (the experiment scripts) inherit both through the environment.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache_dir()))
 enable_compilation_cache()
 

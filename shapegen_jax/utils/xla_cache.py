@@ -13,15 +13,10 @@ from pathlib import Path
 
 import jax
 
-from shapegen_jax.errors import ConfigError
 from shapegen_jax.utils.cache import CACHE_ENV_VAR
 
-# Compilations shorter than this are not worth a disk write and read, by default. The
-# tests set 0 through MIN_SECONDS_ENV_VAR: with their tiny configs nearly every program
-# compiles in under 0.1 s, so 0.1 kept 14 of 308 programs of `generate.py --quick`, and a
-# second process running it took 15.1 s against 10.5 s with all of them kept.
+# Compilations shorter than this are not worth a disk write and read.
 MIN_COMPILE_SECONDS = 0.1
-MIN_SECONDS_ENV_VAR = "SHAPEGEN_XLA_CACHE_MIN_SECONDS"
 
 
 def cache_dir() -> Path:
@@ -35,17 +30,9 @@ def cache_dir() -> Path:
 
 
 def enable_compilation_cache() -> Path:
-    """Points JAX's persistent compilation cache at cache_dir(), keeping programs that
-    took at least $SHAPEGEN_XLA_CACHE_MIN_SECONDS (default MIN_COMPILE_SECONDS) to
-    compile. Returns the folder."""
-    value = os.environ.get(MIN_SECONDS_ENV_VAR, str(MIN_COMPILE_SECONDS))
-    try:
-        min_seconds = float(value)
-    except ValueError:
-        raise ConfigError(f"${MIN_SECONDS_ENV_VAR}: '{value}' is not a number of "
-                          "seconds") from None
+    """Points JAX's persistent compilation cache at cache_dir(). Returns the folder."""
     path = cache_dir()
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_seconds)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
     return path
