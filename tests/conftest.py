@@ -33,7 +33,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from shapegen_jax.runs.workspace import Workspace, quick_config  # noqa: E402
-from shapegen_jax.utils.config_flags import replace_path  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -53,9 +52,7 @@ def run_quick():
     its metrics. The scripts' own flag handling is tested by the tests that start them."""
     def run(module, config_class, workspace, **given):
         given = {name.replace("__", "."): value for name, value in given.items()}
-        config = quick_config(config_class(), module.QUICK, frozenset(given))
-        for dotted, value in given.items():
-            config = replace_path(config, dotted, value)
+        config = quick_config(config_class(), {**module.QUICK, **given})  # given wins
         return module.run(config, Workspace(root=str(workspace), quick=True))
     return run
 
