@@ -1,5 +1,6 @@
 """Function-aware generation: alignment, action correction, compositing, sampling, zarr."""
 
+import copy
 import dataclasses
 import json
 from pathlib import Path
@@ -13,6 +14,7 @@ import trimesh
 import zarr
 
 from shapegen_jax.demo import load_demo
+from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation.closed_loop import stored_generation
 from shapegen_jax.generation import (EpisodeWriter, align_rigid, align_simple,
                                      anchor_offsets, composite_frames, correct_actions,
@@ -22,7 +24,8 @@ from shapegen_jax.generation import (EpisodeWriter, align_rigid, align_simple,
                                      rows_to_poses)
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import SourceFrames, composite_chunks
-from shapegen_jax.generation.planning import plan_episode
+from shapegen_jax.generation.clearance import approach_window
+from shapegen_jax.generation.planning import grasp_shift_of, plan_episode
 from shapegen_jax.generation.shards import episode_count
 from shapegen_jax.generation.source import write_source_zarr
 from shapegen_jax.generation.substitution import Substitution, attach_anchor, mapped_point_sets
@@ -476,6 +479,54 @@ def test_gripper_correction_moves_the_arm_pixels(hand_demo):
     moved = high(points[t], keep[t]).mean(0) - high(src_points[t], src_keep[t]).mean(0)
     expected = demo.camera.T_c2b[:3, :3] @ plan.offsets[t]
     np.testing.assert_allclose(moved, expected, atol=0.003)
+
+
+def test_grasp_shift_moves_the_hand_about_the_held_object(hand_demo):
+    """A shifted grasp moves the hand along the approach axis at the grasp, and with the
+    object's rotation after it, while the object's path stays the task's."""
+    demo = copy.copy(hand_demo[0])
+    # The fingers close over frames 1-3, and the lifted mug turns about its x axis.
+    demo.gripper = np.array([0.05, 0.05, 0.04, 0.03, 0.03, 0.03])
+    turns = np.tile(np.eye(4), (demo.num_frames, 1, 1))
+    turns[:, :3, :3] = se3.rotation_about_axis(
+        np.array([1.0, 0.0, 0.0]), 0.2 * np.maximum(0, np.arange(demo.num_frames) - 2))
+    held = demo.objects["mug"]
+    demo.objects = {**demo.objects, "mug": dataclasses.replace(held, poses=held.poses @ turns)}
+    sub = identity_substitution(demo, factor=1.25)
+    config = GenerationConfig(approach_clearance=0.0)
+    plain = plan_episode(demo, sub, config)
+    shifted = plan_episode(demo, sub, config, grasp_shift=0.01)
+    assert plain.grasp_shift == 0.0 and shifted.grasp_shift == 0.01
+    np.testing.assert_array_equal(shifted.poses, plain.poses)
+    frame = approach_window(demo.gripper, demo.objects["mug"].poses)
+    assert frame == 1
+    moved = shifted.actions[:, :3, 3] - plain.actions[:, :3, 3]
+    np.testing.assert_allclose(moved[frame], 0.01 * demo.actions[frame][:3, 2], atol=1e-5)
+    c2b = demo.camera.T_c2b[:3, :3]
+    turned = plain.poses[:, :3, :3] @ plain.poses[frame, :3, :3].T  # [L, 3, 3] camera frame
+    expected = 0.01 * np.einsum("ij,fjk,k->fi", c2b, turned, c2b.T @ demo.actions[frame][:3, 2])
+    np.testing.assert_allclose(moved, expected, atol=1e-5)
+    assert np.ptp(moved, axis=0).max() > 1e-3  # the hand demo turns the mug after the grasp
+    with pytest.raises(ConfigError, match="grasp_shift.*correction"):
+        plan_episode(demo, sub, GenerationConfig(nogac=True), grasp_shift=0.01)
+
+
+def test_grasp_shift_draws_per_episode(hand_demo):
+    demo = hand_demo[0]
+    other = copy.copy(demo)
+    other.actions = demo.actions @ se3.translation(np.array([0.0, 0.0, 0.01]))
+    config = GenerationConfig(grasp_shift=(-0.005, 0.025), seed=3)
+    draws = [grasp_shift_of(config, demo, k) for k in range(40)]
+    assert draws == [grasp_shift_of(config, demo, k) for k in range(40)]
+    assert min(draws) >= -0.005 and max(draws) <= 0.025 and len(set(draws)) == 40
+    assert grasp_shift_of(dataclasses.replace(config, seed=4), demo, 0) != draws[0]
+    assert grasp_shift_of(config, other, 0) != draws[0]  # another demo draws apart
+    assert grasp_shift_of(GenerationConfig(), demo, 7) == 0.0
+    assert grasp_shift_of(GenerationConfig(grasp_shift=(0.01, 0.01)), demo, 7) == 0.01
+    with pytest.raises(ConfigError, match="grasp_shift.*lo <= hi"):
+        GenerationConfig(grasp_shift=(0.02, 0.01))
+    with pytest.raises(ConfigError, match="grasp_shift.*nogac"):
+        GenerationConfig(nogac=True, grasp_shift=(0.0, 0.01))
 
 
 def test_nofwa_keeps_identity_alignments(hand_demo):

@@ -28,12 +28,19 @@ class GenerationConfig:
     approach_clearance: float = 0.003  # m the open fingers are kept from S_j on the way in, by moving the corrected actions (generation/clearance.py; not in the paper); 0: off.
     finger_size: tuple[float, ...] = (0.020, 0.008, 0.050)  # the gripper's finger boxes x, y, z (m) in the EE frame (z approach, y closing); default: the embedded world's gripper.
     finger_tip_reach: float = 0.010  # m past the TCP along z that the fingertips reach.
+    grasp_shift: tuple[float, ...] = (0.0, 0.0)  # m (lo, hi): each episode's grasp moves this far along the gripper's approach axis (+: deeper), drawn uniform per episode (planning.grasp_shift_of); (0, 0): the mapped x_g as the paper has it.
     seed: int = 0  # seeds sampling and plugging.
 
     def __post_init__(self):
         if len(self.finger_size) != 3 or min(self.finger_size) <= 0:
             raise ConfigError(f"finger_size: {tuple(self.finger_size)} must be 3 positive "
                               "extents x, y, z in metres")
+        if len(self.grasp_shift) != 2 or not self.grasp_shift[0] <= self.grasp_shift[1]:
+            raise ConfigError(f"grasp_shift: {tuple(self.grasp_shift)} must be (lo, hi) in "
+                              "metres with lo <= hi")
+        if self.nogac and tuple(self.grasp_shift) != (0.0, 0.0):
+            raise ConfigError(f"grasp_shift: {tuple(self.grasp_shift)} moves the corrected "
+                              "grasp, but nogac turns the correction off")
         if not self.approach_clearance >= 0:
             raise ConfigError(f"approach_clearance: {self.approach_clearance} m must be >= 0 "
                               "(0 turns it off)")

@@ -12,7 +12,7 @@ from shapegen_jax.errors import GenerationError
 from shapegen_jax.generation import sampling
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.observation import SourceFrames, observe_episode
-from shapegen_jax.generation.planning import EpisodePlan, plan_episode
+from shapegen_jax.generation.planning import EpisodePlan, grasp_shift_of, plan_episode
 from shapegen_jax.generation.substitution import (AnchorSource, PointMapper, Substitution,
                                                   substitutions)
 from shapegen_jax.generation.writer import EpisodeWriter
@@ -45,6 +45,7 @@ def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
         "max_gripper_offset_m": float(np.linalg.norm(plan.offsets, axis=1).max()),
         "approach_clearance": config.approach_clearance,
         "max_approach_push_m": float(np.linalg.norm(plan.pushes, axis=1).max()),
+        "grasp_shift_m": plan.grasp_shift,
         "anchor_object": None if anchor is None else anchor.object_name,
         "anchor_shape": None if anchor is None else anchor.shape_name,
         "anchor_scale": None if anchor is None else anchor.scale,
@@ -95,7 +96,7 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
     episodes = []
     start = time.perf_counter()
     for ordinal, sub in zip(ordinals, subs):
-        plan = plan_episode(demo, sub, config)
+        plan = plan_episode(demo, sub, config, grasp_shift_of(config, demo, ordinal))
         t_plan = time.perf_counter()
         objects = [(renderer_of(mesh), poses) for mesh, poses in plan.objects(sub)]
         timings["plan"] = timings.get("plan", 0.0) + t_plan - start

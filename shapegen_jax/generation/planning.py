@@ -14,10 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
+from shapegen_jax.errors import ConfigError
 from shapegen_jax.generation import alignment, clearance, gripper
 from shapegen_jax.generation.config import GenerationConfig
 from shapegen_jax.generation.substitution import Substitution
 from shapegen_jax.geometry import transforms
+from shapegen_jax.utils.cache import content_key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +34,7 @@ class EpisodePlan:
       pushes: [L, 3] the approach clearance's share of offsets, camera frame.
       actions: [L, 4, 4] corrected a_t' in the base frame.
       anchor_poses: [L, 4, 4] the substituted anchor object -> camera, or None.
+      grasp_shift: m the grasp was moved along the approach axis (plan_episode).
     """
 
     keyframes: np.ndarray
@@ -43,6 +46,7 @@ class EpisodePlan:
     actions: np.ndarray
     pushes: np.ndarray
     anchor_poses: np.ndarray | None = None
+    grasp_shift: float = 0.0
 
     def objects(self, substitution: "Substitution") -> list[tuple[trimesh.Trimesh, np.ndarray]]:
         """(mesh, [L, 4, 4] poses -> camera) of every substituted object to draw."""
@@ -77,12 +81,45 @@ def _keyframes(functionals, point_sets, mapped_sets, nofwa: bool):
         jnp.asarray(points), jnp.asarray(mapped), jnp.asarray(weights), rigid))
 
 
+# Separates the grasp shift's random stream from the other draws seeded by config.seed.
+_GRASP_SHIFT_STREAM = 0x6A5
+
+
+def grasp_shift_of(config: GenerationConfig, demo, ordinal: int) -> float:
+    """The grasp shift (m along the approach axis) of episode `ordinal` of `demo`, uniform
+    in config.grasp_shift and seeded by (config.seed, the demo's actions, ordinal): every
+    share of a run and every rerun draws the same for the same episode, and demos draw
+    apart, so a library shape is not held at one depth in every demo."""
+    lo, hi = (float(v) for v in config.grasp_shift)
+    if hi == lo:
+        return lo
+    demo_key = int(content_key(np.asarray(demo.actions, np.float32), length=8), 16)
+    return float(np.random.default_rng(
+        [config.seed, demo_key, ordinal, _GRASP_SHIFT_STREAM]).uniform(lo, hi))
+
+
+def approach_axis(demo, poses_a: np.ndarray, poses_j: np.ndarray) -> np.ndarray:
+    """The gripper's approach axis (the EE's z) at the first frame of the closing, in
+    S_j's frame [3]; poses_a / poses_j: [L, 4, 4] S_a / S_j -> camera. Until the lift
+    S_j is at rest, so this is the way the fingers went in."""
+    frame = min(clearance.approach_window(demo.gripper, poses_a), demo.num_frames - 1)
+    c2b = np.asarray(demo.camera.T_c2b, np.float64)
+    axis_c = c2b[:3, :3].T @ np.asarray(demo.actions[frame], np.float64)[:3, 2]
+    return np.asarray(poses_j[frame], np.float64)[:3, :3].T @ axis_c
+
+
 def plan_episode(demo, substitution: Substitution,
-                 config: GenerationConfig = GenerationConfig()) -> EpisodePlan:
+                 config: GenerationConfig = GenerationConfig(),
+                 grasp_shift: float = 0.0) -> EpisodePlan:
     """Steps 2 and 3: alignments, T_j(t), gripper offsets and corrected actions (jnp,
     all frames at once), under config's nofwa, nogac and approach_clearance. A
     substituted anchor object is aligned by its own functionals first, so that T^ can
-    aim at where its anchor points now are."""
+    aim at where its anchor points now are.
+
+    grasp_shift (m, `grasp_shift_of`): W_aj(x_g) moved along the approach axis, so the
+    gripper holds S_j that much deeper (+) or shallower, while S_j follows T_j(t) as
+    before: the hand moves about the object, not the object about the task. Needs the
+    correction (x_g annotated, not nogac)."""
     nofwa, nogac = config.nofwa, config.nogac
     name = substitution.object_name
     source = demo.objects[name]
@@ -110,12 +147,19 @@ def plan_episode(demo, substitution: Substitution,
     poses_j = alignment.object_poses(poses_a, alignments, anchors)
     corrected = (substitution.gripper_keypoint is not None
                  and annotation.gripper_keypoint is not None and not nogac)
+    if grasp_shift and not corrected:
+        raise ConfigError(f"grasp_shift: {grasp_shift} m needs the gripper action "
+                          f"correction, which '{name}' does not get (nogac, or no x_g)")
     if not corrected:
         offsets = jnp.zeros((length, 3), jnp.float32)
     else:
+        keypoint_j = np.asarray(substitution.gripper_keypoint, np.float64)
+        if grasp_shift:
+            keypoint_j = keypoint_j + grasp_shift * approach_axis(demo, np.asarray(poses_a),
+                                                                  np.asarray(poses_j))
         offsets = gripper.gripper_offsets(
             poses_a, poses_j, jnp.asarray(annotation.gripper_keypoint, jnp.float32),
-            jnp.asarray(substitution.gripper_keypoint, jnp.float32))
+            jnp.asarray(keypoint_j, jnp.float32))
     c2b = jnp.asarray(demo.camera.T_c2b, jnp.float32)
     actions = gripper.correct_actions(jnp.asarray(demo.actions, jnp.float32), offsets, c2b)
     pushes = np.zeros((length, 3), np.float32)
@@ -127,7 +171,7 @@ def plan_episode(demo, substitution: Substitution,
     return EpisodePlan(keyframes=np.asarray(keyframes), anchor_keyframes=np.asarray(
         anchor_keyframes), alignments=np.asarray(alignments), anchors=np.asarray(anchors),
         poses=np.asarray(poses_j), offsets=np.asarray(offsets), actions=np.asarray(actions),
-        anchor_poses=anchor_poses, pushes=pushes)
+        anchor_poses=anchor_poses, pushes=pushes, grasp_shift=float(grasp_shift))
 
 
 def _approach_pushes(demo, substitution: Substitution, poses_a: np.ndarray,
