@@ -591,8 +591,13 @@ def test_generate_on_an_imported_demo(tmp_path, quick_workspace):
     zarr.open_group(str(out), mode="a").attrs["generation_code"] = "older code"
     assert not _generated_current(out, config)
     # Episodes of today's code appended to those of older code: the zarr is of no one code.
-    generate.run(dataclasses.replace(config, append=True), workspace)
+    # They are appended with their grasps shifted, which each episode's metadata records.
+    generate.run(dataclasses.replace(config, append=True, grasp_shift=(0.004, 0.008)),
+                 workspace)
     assert episode_count(out) == 8 and generate.recorded_generation_code(out) == "mixed"
+    shifts = [e["grasp_shift_m"] for e in zarr.open(str(out), mode="r").attrs["episodes"]]
+    assert shifts[:4] == [0.0] * 4 and all(0.004 <= s <= 0.008 for s in shifts[4:])
+    assert len(set(shifts[4:])) == 4
 
 
 # ---------------------------------------------------------------- pour_water's anchor
