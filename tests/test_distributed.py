@@ -196,6 +196,30 @@ def test_shards_resume_and_merge_in_plan_order(tmp_path):
                                       _episode(index)[0])
 
 
+def test_shards_rejected_units_count_as_done_and_are_left_out(tmp_path):
+    """A replay filter's rejections: logged at once by the process that judged them,
+    finished for a rerun, absent from the merge; a line cut short by a crash is no
+    record, so that unit is judged again."""
+    units = [Unit("demo", k) for k in range(4)]
+    dataset = ShardedDataset(tmp_path / "out.zarr", units, "fp1", WRITER)
+    dataset.open(create=True)
+    _write(dataset, 0, units[0], 0)
+    dataset.reject(1, {"source_demo": "demo", "episode": 1, "verdict": {
+        "success": False, "reason": "collision", "depth": np.float32(3.1)}})
+    with open(dataset.parts / "rejected_0.jsonl", "a") as log:
+        log.write('{"unit": "demo#2", "source_demo": "de')  # killed mid-line
+    assert dataset.finished() == {"demo#0", "demo#1"}
+    assert dataset.rejected()["demo#1"]["verdict"]["depth"] == pytest.approx(3.1)
+    with pytest.raises(GenerationError, match="2 of 4 episodes are not generated yet"):
+        dataset.merge()
+    _write(dataset, 0, units[2], 2)
+    dataset.reject(0, {"source_demo": "demo", "episode": 3, "verdict": {"success": False}})
+    assert dataset.merge() == 2
+    merged = zarr.open_group(str(tmp_path / "out.zarr"), mode="r")
+    assert [e["episode"] for e in merged.attrs["episodes"]] == [0, 2]
+    assert merged["meta/episode_ends"][:].tolist() == [3, 6]
+
+
 def test_shards_refuse_another_runs_parts(tmp_path):
     units = [Unit("demo", 0)]
     ShardedDataset(tmp_path / "out.zarr", units, "fp1", WRITER).open(create=True)

@@ -16,6 +16,7 @@ import zarr
 from shapegen_jax.demo import load_demo
 from shapegen_jax.errors import ConfigError
 from shapegen_jax.evaluation.closed_loop import stored_generation
+from shapegen_jax.evaluation.replay_filter import ReplayFilter, library_shapes
 from shapegen_jax.generation import (EpisodeWriter, align_rigid, align_simple,
                                      anchor_offsets, composite_frames, correct_actions,
                                      correct_actions_matrix, coverage, downsample,
@@ -36,6 +37,8 @@ from shapegen_jax.runs import generate, import_demo
 from shapegen_jax.runs.make_demo import make_demos
 from shapegen_jax.runs.policy_setup import _generated_current, data_key
 from shapegen_jax.runs.workspace import Workspace, quick_config
+from shapegen_jax.world import predicates
+from shapegen_jax.world.replay import replay_demo, shape_of
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
 W, H = 160, 120
@@ -598,6 +601,30 @@ def test_generate_on_an_imported_demo(tmp_path, quick_workspace):
     shifts = [e["grasp_shift_m"] for e in zarr.open(str(out), mode="r").attrs["episodes"]]
     assert shifts[:4] == [0.0] * 4 and all(0.004 <= s <= 0.008 for s in shifts[4:])
     assert len(set(shifts[4:])) == 4
+    # The replay filter needs the world the demo was recorded in, which an import lacks.
+    with pytest.raises(ConfigError, match="imported_hang_mug_0/world.json is missing"):
+        generate.run(dataclasses.replace(config, replay_filter=True,
+                                         out=str(tmp_path / "f.zarr")), workspace)
+    assert not (tmp_path / "f.zarr.parts").exists()
+
+
+def test_generate_with_the_replay_filter(tmp_path, quick_workspace):
+    """--replay_filter on the built-in demo: every planned episode is judged; the zarr
+    holds the ones that succeed (each with its verdict), and metrics list the others."""
+    workspace = Workspace(str(quick_workspace), quick=True)
+    config = quick_config(generate.GenerateConfig(out=str(tmp_path / "f.zarr"),
+                                                  out_dir=str(tmp_path / "results"),
+                                                  replay_filter=True), generate.QUICK)
+    metrics = generate.run(config, workspace, progress=False)
+    verdicts = [e["verdict"] for e in metrics["per_episode"]]
+    kept = [v["success"] for v in verdicts]
+    assert len(verdicts) == 4 and metrics["episodes"] == sum(kept)
+    assert metrics["episodes_rejected"] == 4 - sum(kept) == len(metrics["rejected"])
+    assert all(r["reason"] in predicates.REASONS for r in metrics["rejected"])
+    assert episode_count(tmp_path / "f.zarr") == sum(kept)
+    if sum(kept):
+        episodes = zarr.open(str(tmp_path / "f.zarr"), mode="r").attrs["episodes"]
+        assert all(e["verdict"]["success"] for e in episodes)
 
 
 # ---------------------------------------------------------------- pour_water's anchor
@@ -656,6 +683,40 @@ def test_substituted_anchor_moves_the_spout_with_the_rim(pour_demo):
     np.testing.assert_allclose(nofwa.anchor_poses, source, atol=1e-5)
     assert [m for m, _ in plan.objects(attach_anchor(demo, kettle, mug))] == [kettle.mesh,
                                                                               mug.mesh]
+
+
+def test_replay_filter_judges_planned_episodes_in_the_recorded_world(pour_demo, tmp_path):
+    """The filter replays a plan in the demo's world: the source kettle, planned onto
+    itself, succeeds as the demo does, also with the static mug substituted by itself
+    (at its planned pose); the arm moved 4 cm sideways fails, with a reason."""
+    demo = pour_demo
+    world = json.loads((Path(demo.root) / "world.json").read_text())
+    shapes = {f"{name}x1.0": shape_of(o["category"], o["seed"])
+              for name, o in world["objects"].items()}
+    judge = ReplayFilter.for_demo(demo, "kettle", shapes)
+    kettle = exact_substitution(demo, "kettle", 1.0)
+    plan = plan_episode(demo, kettle)
+    assert replay_demo(demo.root).success
+    assert judge(kettle, plan)["success"]
+    mug = exact_substitution(demo, "static_mug", 1.0, anchored_by="kettle")
+    both = attach_anchor(demo, kettle, mug)
+    assert judge(both, plan_episode(demo, both))["success"]
+    moved = plan.actions.copy()
+    moved[:, 1, 3] += 0.04
+    verdict = judge(kettle, dataclasses.replace(plan, actions=moved))
+    assert not verdict["success"] and verdict["reason"] in predicates.REASONS
+    assert verdict["message"]
+    # What it cannot judge is one clear error: a demo not recorded in the world, a
+    # library shape made from a mesh file.
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    with pytest.raises(ConfigError, match="bare/world.json is missing"):
+        ReplayFilter.for_demo(dataclasses.replace(demo, root=bare), "kettle", shapes)
+    with pytest.raises(ConfigError, match="grips 'kettle', but this run substitutes"):
+        ReplayFilter.for_demo(demo, "static_mug", shapes)
+    scan = type("Record", (), {"name": "scan", "source": "/data/scan.obj"})
+    with pytest.raises(ConfigError, match="'scan' comes from /data/scan.obj"):
+        library_shapes(type("Library", (), {"records": [scan]}))
 
 
 def test_source_frames_remove_every_substituted_object(pour_demo):

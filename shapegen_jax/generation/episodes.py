@@ -1,10 +1,12 @@
 """Generation of episodes, steps 1-5 for every (shape, scale) of a plugged source object:
-substitution, planning, novel observations, and the zarr writer."""
+substitution, planning, novel observations, and the zarr writer; optionally a screen
+between planning and observing (the run's replay filter)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -55,24 +57,40 @@ def episode_metadata(demo, substitution: Substitution, plan: EpisodePlan,
     }
 
 
+@dataclasses.dataclass(frozen=True)
+class EpisodeScreen:
+    """A check of each planned episode before it is observed and written.
+
+    judge(substitution, plan) -> a verdict {"success": bool, "reason": str | None, ...};
+    an episode judged unsuccessful is neither observed nor written, and
+    reject(metadata | {"verdict": verdict}) records it, so that it counts as done.
+    """
+
+    judge: Callable[[Substitution, EpisodePlan], dict]
+    reject: Callable[[dict], None]
+
+
 def generate_episodes(demo, plugged: PointMapper, object_name: str, indices: Sequence[int],
                       scales: Sequence[float], writer: EpisodeWriter, config: GenerationConfig,
                       frames: SourceFrames | None = None, progress: bool = True,
                       anchor: AnchorSource | None = None,
-                      episodes: Sequence[int] | None = None) -> dict:
+                      episodes: Sequence[int] | None = None,
+                      screen: EpisodeScreen | None = None) -> dict:
     """Steps 1-5 for every (shape, scale), shapes outer, or for the ordinals `episodes`
     of that order only (None: all; `substitutions`). Each episode's metadata carries its
-    ordinal ("episode"). Returns timings and per-episode summaries."""
+    ordinal ("episode"). screen: judges each plan first (EpisodeScreen). Returns timings
+    and per-episode summaries (a screened episode's with its "verdict", a rejected
+    one's with 0 frames)."""
     pool = sampling.SamplerPool(config.workers)
     try:
         return _generate_episodes(demo, plugged, object_name, indices, scales, writer, config,
-                                  frames, progress, pool, anchor, episodes)
+                                  frames, progress, pool, anchor, episodes, screen)
     finally:
         pool.close()
 
 
 def _generate_episodes(demo, plugged, object_name, indices, scales, writer, config, frames,
-                       progress, pool, anchor, selected) -> dict:
+                       progress, pool, anchor, selected, screen) -> dict:
     timings: dict = {}
     ordinals = list(range(len(indices) * len(scales))) if selected is None else sorted(selected)
     subs = substitutions(demo, plugged, object_name, indices, scales, anchor, timings,
@@ -98,8 +116,27 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
     for ordinal, sub in zip(ordinals, subs):
         plan = plan_episode(demo, sub, config, grasp_shift_of(config, demo, ordinal))
         t_plan = time.perf_counter()
-        objects = [(renderer_of(mesh), poses) for mesh, poses in plan.objects(sub)]
         timings["plan"] = timings.get("plan", 0.0) + t_plan - start
+        verdict = None
+        if screen is not None:
+            verdict = screen.judge(sub, plan)
+            timings["screen"] = timings.get("screen", 0.0) + time.perf_counter() - t_plan
+            t_plan = time.perf_counter()
+        summary = {"episode": ordinal, "shape": sub.shape_name, "scale": sub.scale,
+                   "anchor_shape": sub.anchor.shape_name if sub.anchor else None,
+                   "max_gripper_offset_m": float(np.linalg.norm(plan.offsets, axis=1).max())}
+        judged = {} if verdict is None else {"verdict": verdict}
+        if verdict is not None and not verdict["success"]:
+            screen.reject(episode_metadata(demo, sub, plan, config, 0, plug_losses(plugged),
+                                           ordinal) | judged)
+            episodes.append(summary | judged | {"seconds": time.perf_counter() - start,
+                                                "frames": 0})
+            if progress:
+                print(f"  [{len(episodes)}/{len(ordinals)}] {sub.shape_name} x{sub.scale:g}: "
+                      f"left out, {verdict['reason']}: {verdict.get('message') or ''}")
+            start = time.perf_counter()
+            continue
+        objects = [(renderer_of(mesh), poses) for mesh, poses in plan.objects(sub)]
         timings["scene"] = timings.get("scene", 0.0) + time.perf_counter() - t_plan
         points = observe_episode(frames, objects, plan.offsets, config, timings,
                                  seed=config.seed, pool=pool)
@@ -107,14 +144,11 @@ def _generate_episodes(demo, plugged, object_name, indices, scales, writer, conf
         length = frames.length
         writer.add_episode(points, plan.actions[:length], demo.gripper[:length],
                            episode_metadata(demo, sub, plan, config, length,
-                                            plug_losses(plugged), ordinal))
+                                            plug_losses(plugged), ordinal) | judged)
         timings["write"] = timings.get("write", 0.0) + time.perf_counter() - t_write
         renderers.pop(id(sub.mesh), None)
-        episodes.append({"episode": ordinal, "shape": sub.shape_name, "scale": sub.scale,
-                         "anchor_shape": sub.anchor.shape_name if sub.anchor else None,
-                         "seconds": time.perf_counter() - start, "frames": length,
-                         "max_gripper_offset_m": float(np.linalg.norm(plan.offsets,
-                                                                       axis=1).max())})
+        episodes.append(summary | judged | {"seconds": time.perf_counter() - start,
+                                            "frames": length})
         if progress:
             extra = (f" (anchor {sub.anchor.shape_name} x{sub.anchor.scale:g})"
                      if sub.anchor else "")

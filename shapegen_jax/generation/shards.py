@@ -4,6 +4,8 @@
         plan.json             the run's episodes in their final order (a unit each), and
                               a fingerprint of the run; a rerun of another run is refused
         process_<p>.zarr      the episodes process p finished (EpisodeWriter layout)
+        rejected_<p>.jsonl    the units process p judged and left out (a replay filter's
+                              failures), one JSON line each, with why
     <out>                     the merged dataset, written once every unit is done
 
 A unit is one episode of the plan: (source demo, ordinal of its (shape, scale) in that
@@ -13,13 +15,15 @@ shard's meta/episode_ends covers it (written last), so nothing half-written is r
 an episode, and a rerun after a crash or a preemption skips every finished unit, in
 whichever shard it is, and makes the rest. The merge orders episodes by their unit's
 place in the plan, so the dataset is the same whatever the number of processes (or of
-reruns). Then the parts folder is removed.
+reruns). A rejected unit counts as finished, and the merge leaves it out. Then the
+parts folder is removed.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 import shutil
 from typing import Sequence
@@ -28,9 +32,10 @@ import numpy as np
 import zarr
 
 from shapegen_jax.errors import GenerationError
-from shapegen_jax.generation.writer import EpisodeWriter
+from shapegen_jax.generation.writer import EpisodeWriter, jsonable
 
 PLAN_FILE = "plan.json"
+REJECTED_PREFIX = "rejected_"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,8 +105,35 @@ class ShardedDataset:
         return [_Shard(path, self.writer_options["state_key"]) for path in self.shard_paths()]
 
     def finished(self) -> set[str]:
-        """Keys of the units some shard holds completely."""
-        return {unit_of(m).key() for shard in self._shards() for m in shard.metadata}
+        """Keys of the units some shard holds completely, and of the rejected ones."""
+        return ({unit_of(m).key() for shard in self._shards() for m in shard.metadata}
+                | set(self.rejected()))
+
+    def reject(self, process_id: int, record: dict) -> None:
+        """Records a unit that process process_id judged and left out. record: the
+        episode's metadata (its unit: "source_demo", "episode") and why; written at once
+        (flushed, fsynced), so a rerun does not judge it again."""
+        path = self.parts / f"{REJECTED_PREFIX}{process_id}.jsonl"
+        line = json.dumps({"unit": unit_of(record).key()} | record, default=jsonable) + "\n"
+        if path.is_file() and not path.read_bytes().endswith(b"\n") and path.stat().st_size:
+            line = "\n" + line  # a line cut short by a crash stays alone, and unread
+        with open(path, "a") as log:
+            log.write(line)
+            log.flush()
+            os.fsync(log.fileno())
+
+    def rejected(self) -> dict[str, dict]:
+        """The rejected units' records by unit key, from every process's log (a line cut
+        short by a crash is not a record: that unit is judged again)."""
+        records: dict[str, dict] = {}
+        for path in sorted(self.parts.glob(f"{REJECTED_PREFIX}*.jsonl")):
+            for line in path.read_text().splitlines():
+                try:
+                    record = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                records.setdefault(record["unit"], record)
+        return records
 
     def writer(self, process_id: int) -> EpisodeWriter:
         """Process process_id's shard, opened for appending (which cuts a partial last
@@ -113,12 +145,15 @@ class ShardedDataset:
         """Writes the merged zarr from the shards, in plan order, and removes the parts.
         append: add to the episodes `out` had when the run began (plan.json records
         that count, so a merge interrupted and run again does not add twice). Returns the
-        number of episodes merged; a unit no shard holds raises GenerationError."""
+        number of episodes merged (the rejected units left out); a unit that is neither in
+        a shard nor rejected raises GenerationError."""
         located: dict[str, tuple[_Shard, int]] = {}
         for shard in self._shards():
             for index, metadata in enumerate(shard.metadata):
                 located.setdefault(unit_of(metadata).key(), (shard, index))
-        missing = [u.key() for u in self.units if u.key() not in located]
+        rejected = self.rejected()
+        missing = [u.key() for u in self.units
+                   if u.key() not in located and u.key() not in rejected]
         if missing:
             raise GenerationError(f"{self.parts}: {len(missing)} of {len(self.units)} "
                                   f"episodes are not generated yet (first: {missing[0]})")
@@ -135,14 +170,15 @@ class ShardedDataset:
             target = self.out.with_name(self.out.name + ".merging")
             shutil.rmtree(target, ignore_errors=True)
             merged = EpisodeWriter(target, **self.writer_options)
-        for unit in self.units:
+        kept = [unit for unit in self.units if unit.key() in located]
+        for unit in kept:
             shard, index = located[unit.key()]
             merged.add_rows(*shard.episode(index))
         if not append:
             shutil.rmtree(self.out, ignore_errors=True)
             target.rename(self.out)
         shutil.rmtree(self.parts)
-        return len(self.units)
+        return len(kept)
 
 
 class _Shard:

@@ -186,7 +186,7 @@ class EpisodeWriter:
         data[self.state_key].append(np.asarray(state, np.float32))
         data["action"].append(np.asarray(action, np.float32))
         episodes = list(self.root.attrs.get("episodes", []))
-        episodes.append(json.loads(json.dumps(metadata or {}, default=_jsonable)))
+        episodes.append(json.loads(json.dumps(metadata or {}, default=jsonable)))
         self.root.attrs["episodes"] = episodes
         self.root["meta/episode_ends"].append(np.asarray([self.num_frames], np.int64))
 
@@ -198,7 +198,8 @@ class EpisodeWriter:
             self._truncate_partial()
 
 
-def _jsonable(value):
+def jsonable(value):
+    """numpy values in episode metadata, as JSON (json.dumps' default)."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, (np.floating, np.integer)):

@@ -16,6 +16,9 @@ and every library shape j at the appendix's scales (bounding-box diagonal 0.8, 1
   5. the episode is appended to the DP3/ManiFlow zarr (writer.py).
 
 Ablations: nofwa (T~ = T^ = I: S_j only scaled, placed at T_t) and nogac (T^g = I).
+--replay_filter replays each planned episode in the embedded world first and leaves out
+the ones that fail (evaluation/replay_filter.py; demos recorded there, procedural
+libraries).
 A missing default demo or library is made first (runs/inputs.py), by process 0 alone.
 
 The episodes (demo x shape x scale, the units) are split over the run's processes
@@ -38,8 +41,9 @@ import zarr
 
 from shapegen_jax.demo import SourceDemo, load_demo
 from shapegen_jax.errors import GenerationError, MissingInputError
+from shapegen_jax.evaluation.replay_filter import ReplayFilter, library_shapes
 from shapegen_jax.generation.config import GenerationConfig
-from shapegen_jax.generation.episodes import generate_episodes
+from shapegen_jax.generation.episodes import EpisodeScreen, generate_episodes
 from shapegen_jax.generation.figures import episode_figure
 from shapegen_jax.generation.shards import ShardedDataset, Unit, episode_count
 from shapegen_jax.generation.substitution import (AnchorSource, anchor_objects, choose_object,
@@ -72,6 +76,7 @@ class GenerateConfig(GenerationConfig):
     action_is_next: bool = True  # zarr action[t] = pose at t+1 (DP3), else the pose at t.
     state_key: str = "state"  # zarr state array: state | agent_pos (DemoGen, DP3 real-robot datasets).
     action_mode: str = "absolute"  # zarr actions: absolute poses | delta (change to the next pose; generation/writer.py).
+    replay_filter: bool = False  # replay each planned episode open loop in the embedded world and leave out the ones that fail (MimicGen's filter; needs demos with world.json and libraries of procedural shapes).
     figure: bool = True  # write a PNG/GIF of generated point clouds beside the source's.
     share: str = ""  # "i/n": make only the i-th of n round-robin shares of the episodes into <out>.parts/, no merge (job arrays; a plain rerun merges); "": this run's process group's share, then merge.
 
@@ -171,9 +176,12 @@ def source_jobs(config: GenerateConfig, workspace: Workspace,
     # No --demo: the one built-in demo of --task ("" to substitution_inputs).
     for folder in [str(f) for f in expand_demos(config.demo_patterns())] or [""]:
         demo, library_dir, library = substitution_inputs(config, workspace, progress, folder)
-        jobs.append(SourceJob(demo, library_dir, library,
-                              choose_object(demo, library.category, config.object),
-                              resolve_shapes(library, config.shapes, config.include_template)))
+        job = SourceJob(demo, library_dir, library,
+                        choose_object(demo, library.category, config.object),
+                        resolve_shapes(library, config.shapes, config.include_template))
+        if config.replay_filter:  # what it cannot judge fails here, before any episode
+            ReplayFilter.for_demo(demo, job.object_name, library_shapes(library))
+        jobs.append(job)
     return jobs
 
 
@@ -272,7 +280,8 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
         results.append(generate_episodes(
             job.demo, job.plugged, job.object_name, job.indices, config.scales, writer, config,
             progress=progress, anchor=job.anchor,
-            episodes=[u.episode for u in mine if u.demo == job.root]))
+            episodes=[u.episode for u in mine if u.demo == job.root],
+            screen=replay_screen(job, dataset, pid) if config.replay_filter else None))
         for episode in results[-1]["episodes"]:
             episode["demo"] = job.root
     share = {"process": pid, "episodes": [e for r in results for e in r["episodes"]],
@@ -287,6 +296,7 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
     shares = [json.loads(p.read_text())
               for p in sorted(dataset.parts.glob(f"{STATS_PREFIX}*.json"))]
     t_merge = time.perf_counter()
+    rejected = list(dataset.rejected().values())  # the merge removes the parts folder
     code = generation_code()
     # Appended to episodes of other (or unrecorded) code, the zarr is of no one code.
     before = (recorded_generation_code(zarr_path) if config.append and episode_count(zarr_path)
@@ -296,7 +306,17 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
         code if before == code else "mixed")
     seconds_merge = time.perf_counter() - t_merge
     return _write_metrics(config, workspace, jobs, zarr_path, merged, shares, seconds_merge,
-                          num)
+                          num, rejected)
+
+
+def replay_screen(job: SourceJob, dataset: ShardedDataset, process_id: int) -> EpisodeScreen:
+    """--replay_filter's screen of a plugged job: its episodes judged in the demo's
+    recorded world, the failures recorded as done in this process's rejection log."""
+    shapes = library_shapes(job.library)
+    if job.anchor is not None:
+        shapes |= library_shapes(job.anchor.plugged.library)
+    judge = ReplayFilter.for_demo(job.demo, job.object_name, shapes)
+    return EpisodeScreen(judge=judge, reject=lambda record: dataset.reject(process_id, record))
 
 
 def _summed(timings: list[dict]) -> dict:
@@ -309,8 +329,9 @@ def _summed(timings: list[dict]) -> dict:
 
 def _write_metrics(config: GenerateConfig, workspace: Workspace, jobs: list[SourceJob],
                    zarr_path: Path, merged: int, shares: list[dict], seconds_merge: float,
-                   num_processes: int) -> dict:
-    """metrics.json (and the figure) of a finished run, from every process's share."""
+                   num_processes: int, rejected: list[dict]) -> dict:
+    """metrics.json (and the figure) of a finished run, from every process's share and
+    the rejection records of the replay filter."""
     out_dir = config.results_dir(workspace)
     order = {job.root: i for i, job in enumerate(jobs)}
     episodes = sorted((e for share in shares for e in share["episodes"]),
@@ -319,7 +340,7 @@ def _write_metrics(config: GenerateConfig, workspace: Workspace, jobs: list[Sour
     # The processes generate side by side: the slowest one's time is the run's.
     seconds_generate = max(share["seconds_generate"] for share in shares)
     figure = None
-    if config.figure:
+    if config.figure and merged:  # the replay filter may have left nothing to show
         figure = episode_figure(jobs[0].demo, zarr_path, episode_count(zarr_path) - merged, out_dir,
                                 config)
     first = jobs[0]
@@ -331,6 +352,10 @@ def _write_metrics(config: GenerateConfig, workspace: Workspace, jobs: list[Sour
         "zarr": str(zarr_path), "episodes": merged, "episodes_generated": len(episodes),
         "frames": frames, "num_points": config.num_points, "sampling": config.sampling,
         "nofwa": config.nofwa, "nogac": config.nogac, "num_processes": num_processes,
+        "replay_filter": config.replay_filter, "episodes_rejected": len(rejected),
+        "rejected": [{"demo": r["source_demo"], "episode": r["episode"], "shape": r["shape"],
+                      "scale": r["scale"], "reason": r["verdict"]["reason"],
+                      "message": r["verdict"]["message"]} for r in rejected],
         "seconds_load": max(s["seconds_load"] for s in shares),
         "seconds_plug": max(s["seconds_plug"] for s in shares),
         "plug_cached": all(s["plug_cached"] for s in shares),

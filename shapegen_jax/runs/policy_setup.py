@@ -101,6 +101,7 @@ class PolicyDataConfig:
     table_margin: float = 0.005  # m: the zarrs and the rollouts drop the table top before sampling those points (GenerationConfig.table_margin); 0 keeps it (then 71-111 of 1024 lie above it).
     generation_scales: tuple[float, ...] = (0.8, 1.0, 1.2)  # bbox scales of the generated shapes.
     generation_grasp_shift: tuple[float, ...] = (0.0, 0.0)  # m (lo, hi): each generated episode's grasp moved along the approach axis, uniform (GenerationConfig.grasp_shift); not for nogac, which has no correction to move.
+    generation_replay_filter: bool = False  # leave out the generated episodes that fail when replayed in the embedded world (generate.py --replay_filter).
     seeds: tuple[int, ...] = (0, 1)  # policies per data set, trained as one population.
     observation: ObservationConfig = ObservationConfig()  # what the policies see.
     fit: PolicyFitConfig = TABLE_FIT  # their training.
@@ -174,6 +175,7 @@ def generated_zarrs(config: PolicyDataConfig, workspace: Workspace, demos: Seque
     `request`'s GenerateConfig fields, at config's points and scales unless given),
     each made when missing or made with other settings."""
     request = {"scales": config.generation_scales, "table_margin": config.table_margin,
+               "replay_filter": config.generation_replay_filter,
                **({} if request.get("nogac") else
                   {"grasp_shift": config.generation_grasp_shift}), **request}
     generated = []

@@ -58,9 +58,22 @@ def _record(name: str, source: str, mesh: trimesh.Trimesh, **kwargs) -> ShapeRec
                        mesh_unit=mesh_unit, **kwargs)
 
 
+PROCEDURAL_PREFIX = "procedural"
+
+
+def procedural_identity(source: str) -> tuple[str, int] | None:
+    """(category, seed) of a record's source "procedural:<category>:<seed>", or None for
+    any other source (a path, "<memory>")."""
+    prefix, _, rest = source.partition(":")
+    category, _, seed = rest.partition(":")
+    if prefix != PROCEDURAL_PREFIX or not category or not seed.isdigit():
+        return None
+    return category, int(seed)
+
+
 def from_procedural(shape: ProceduralShape) -> ShapeRecord:
     """Record of a procedural family member (already metric and canonical)."""
-    return _record(shape.name, f"procedural:{shape.category}:{shape.seed}", shape.mesh,
+    return _record(shape.name, f"{PROCEDURAL_PREFIX}:{shape.category}:{shape.seed}", shape.mesh,
                    face_parts=shape.face_parts, part_names=tuple(shape.part_names),
                    procedural=shape)
 
