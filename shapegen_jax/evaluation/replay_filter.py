@@ -10,10 +10,13 @@ fails, as MimicGen keeps only the generated episodes that succeed in simulation.
     verdict = judge(substitution, plan)     # {"success", "reason", "message", ...}
 
 The verdict is world/replay.py's, the one definition of success that the replay tables
-use: the substituted object at the plan's first pose, the plan's corrected actions and
-the demo's gripper widths, among the recorded props, with a substituted anchor (the
-static mug of pour_water) at its planned pose and an anchor left as recorded at its
-recorded one.
+use, on the episode as it is written: the substituted object at its planned first pose
+T_j(0) (where the episode's observations show it), the plan's corrected actions and the
+demo's gripper widths, among the recorded props, with a substituted anchor (the static
+mug of pour_water) at its planned pose and an anchor left as recorded at its recorded
+one. (The replay tables stand a test object where the source object stood instead, so
+that they do not forgive a correspondence error; the filter asks whether an episode is
+a consistent demonstration.)
 """
 
 from __future__ import annotations
@@ -85,10 +88,8 @@ class ReplayFilter:
         if record["gripped"] != object_name:
             raise ConfigError(f"replay_filter: {root / WORLD_FILE} grips '{record['gripped']}'"
                               f", but this run substitutes '{object_name}'")
-        recorded = {name: (R.ReplayObject.from_seed(o["category"], o["seed"],
-                                                    o.get("scale", 1.0)),
-                           np.asarray(o["start_pose_base"], float))
-                    for name, o in record["objects"].items() if name != object_name}
+        recorded = R.recorded_objects(record)
+        recorded.pop(object_name)
         return cls(task=record["task"], layout=world.layout,
                    T_c2b=np.asarray(demo.camera.T_c2b, np.float64),
                    gripper=np.asarray(demo.gripper, np.float64), shapes=dict(shapes),

@@ -390,6 +390,14 @@ def replay_episode(episode: E.Episode) -> ReplayResult:
                   episode.object_poses[gripped][0], episode.actions, episode.gripper, static)
 
 
+def recorded_objects(record: dict) -> dict[str, tuple[ReplayObject, np.ndarray]]:
+    """name -> (ReplayObject, start pose [4, 4] object -> base) of every object of a
+    world.json record (make.py: category, seed, optional "scale", start_pose_base)."""
+    return {name: (ReplayObject.from_seed(o["category"], o["seed"], o.get("scale", 1.0)),
+                   np.asarray(o["start_pose_base"], float))
+            for name, o in record["objects"].items()}
+
+
 def replay_demo(demo_dir: str | Path) -> ReplayResult:
     """Replays a demo folder written by make.py: world.json gives the task, the props,
     each object's (category, seed, optional "scale" (default 1), start_pose_base) and
@@ -398,9 +406,7 @@ def replay_demo(demo_dir: str | Path) -> ReplayResult:
     root = Path(demo_dir)
     record = json.loads((root / WORLD_FILE).read_text())
     layout = W.Layout.from_json(record["layout"])
-    objects = {name: (ReplayObject.from_seed(o["category"], o["seed"], o.get("scale", 1.0)),
-                      np.asarray(o["start_pose_base"], float))
-               for name, o in record["objects"].items()}
+    objects = recorded_objects(record)
     gripped = record["gripped"]
     obj, start = objects.pop(gripped)
     return replay(record["task"], layout, obj, start, np.load(root / ACTIONS_FILE),
