@@ -48,7 +48,7 @@ from shapegen_jax.policy.inference import Policy, predict_chunks
 from shapegen_jax.visualization.figures import point_sets_figure
 from shapegen_jax.world import expert as E
 from shapegen_jax.world.recording import load_world
-from shapegen_jax.world.replay import ReplayObject
+from shapegen_jax.world.replay import ReplayObject, recorded_objects
 from shapegen_jax.world.rollout import RolloutCase, run_rollouts
 
 
@@ -133,9 +133,8 @@ def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: floa
     for shape in shapes:
         for demo, (world, record) in zip(demos, worlds):
             gripped = record["gripped"]
-            static = {name: (ReplayObject.from_seed(o["category"], o["seed"], o.get("scale", 1.0)),
-                             np.asarray(o["start_pose_base"], float))
-                      for name, o in record["objects"].items() if name != gripped}
+            static = recorded_objects(record)
+            static.pop(gripped)
             start = np.asarray(demo.camera.T_c2b, float) @ demo.objects[gripped].poses[0]
             cases.append(RolloutCase(task=task, camera=world.camera, layout=world.layout,
                                      obj=ReplayObject(shape, float(scale)), start_pose=start,
