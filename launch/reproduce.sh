@@ -28,3 +28,10 @@ $py experiments/view.py demos/hang_mug_0 --compare generated/hang_mug_0.zarr --b
     --frame 120 --port 0 --screenshot results/browser/view.png
 $py experiments/table_main.py
 $py experiments/table_sr_variance.py
+# The replay filter on the policy tables' generation settings (their 5 demos per task,
+# made by table_main above): results/replay_filter_<task>/.
+for task in hang_mug hang_mug_hard serve_kettle pour_water; do
+  $py experiments/generate.py --demo "demos/${task}_[0-4]" --num_points 1024 \
+      --table_margin 0.005 --figure=false --replay_filter \
+      --out generated/replay_filter_${task}.zarr --out_dir results/replay_filter_${task}
+done
