@@ -133,8 +133,7 @@ def rollout_cases(task: str, demo_paths: Sequence, shapes: Sequence, scale: floa
     for shape in shapes:
         for demo, (world, record) in zip(demos, worlds):
             gripped = record["gripped"]
-            static = recorded_objects(record)
-            static.pop(gripped)
+            static = recorded_objects(record, leave_out=gripped)
             start = np.asarray(demo.camera.T_c2b, float) @ demo.objects[gripped].poses[0]
             cases.append(RolloutCase(task=task, camera=world.camera, layout=world.layout,
                                      obj=ReplayObject(shape, float(scale)), start_pose=start,

@@ -88,12 +88,10 @@ class ReplayFilter:
         if record["gripped"] != object_name:
             raise ConfigError(f"replay_filter: {root / WORLD_FILE} grips '{record['gripped']}'"
                               f", but this run substitutes '{object_name}'")
-        recorded = R.recorded_objects(record)
-        recorded.pop(object_name)
         return cls(task=record["task"], layout=world.layout,
                    T_c2b=np.asarray(demo.camera.T_c2b, np.float64),
                    gripper=np.asarray(demo.gripper, np.float64), shapes=dict(shapes),
-                   recorded=recorded)
+                   recorded=R.recorded_objects(record, leave_out=object_name))
 
     def _placed(self, substitution: Substitution, pose_camera: np.ndarray):
         return (R.ReplayObject(self.shapes[substitution.shape_name],

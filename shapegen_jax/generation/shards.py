@@ -115,8 +115,11 @@ class ShardedDataset:
         (flushed, fsynced), so a rerun does not judge it again."""
         path = self.parts / f"{REJECTED_PREFIX}{process_id}.jsonl"
         line = json.dumps({"unit": unit_of(record).key()} | record, default=jsonable) + "\n"
-        if path.is_file() and not path.read_bytes().endswith(b"\n") and path.stat().st_size:
-            line = "\n" + line  # a line cut short by a crash stays alone, and unread
+        if path.is_file() and path.stat().st_size:
+            with open(path, "rb") as log:
+                log.seek(-1, os.SEEK_END)
+                if log.read(1) != b"\n":
+                    line = "\n" + line  # a line cut short by a crash stays alone, unread
         with open(path, "a") as log:
             log.write(line)
             log.flush()

@@ -151,7 +151,7 @@ def substitution_inputs(config: GenerateConfig, workspace: Workspace, progress: 
 @dataclasses.dataclass
 class SourceJob:
     """One source demo of a run: what its episodes substitute, and from which library.
-    plugged and anchor are set by `plug_job`."""
+    plugged and anchor are set by `plug_job`, replay by source_jobs (--replay_filter)."""
 
     demo: SourceDemo
     library_dir: Path
@@ -160,6 +160,7 @@ class SourceJob:
     indices: list[int]
     plugged: PluggedShape | None = None
     anchor: AnchorSource | None = None
+    replay: ReplayFilter | None = None  # --replay_filter's judge (made by source_jobs)
 
     @property
     def root(self) -> str:
@@ -180,7 +181,7 @@ def source_jobs(config: GenerateConfig, workspace: Workspace,
                         choose_object(demo, library.category, config.object),
                         resolve_shapes(library, config.shapes, config.include_template))
         if config.replay_filter:  # what it cannot judge fails here, before any episode
-            ReplayFilter.for_demo(demo, job.object_name, library_shapes(library))
+            job.replay = ReplayFilter.for_demo(demo, job.object_name, library_shapes(library))
         jobs.append(job)
     return jobs
 
@@ -312,10 +313,10 @@ def run(config: GenerateConfig, workspace: Workspace = Workspace(), progress: bo
 def replay_screen(job: SourceJob, dataset: ShardedDataset, process_id: int) -> EpisodeScreen:
     """--replay_filter's screen of a plugged job: its episodes judged in the demo's
     recorded world, the failures recorded as done in this process's rejection log."""
-    shapes = library_shapes(job.library)
+    judge = job.replay
     if job.anchor is not None:
-        shapes |= library_shapes(job.anchor.plugged.library)
-    judge = ReplayFilter.for_demo(job.demo, job.object_name, shapes)
+        judge = dataclasses.replace(judge, shapes=judge.shapes
+                                    | library_shapes(job.anchor.plugged.library))
     return EpisodeScreen(judge=judge, reject=lambda record: dataset.reject(process_id, record))
 
 

@@ -390,12 +390,14 @@ def replay_episode(episode: E.Episode) -> ReplayResult:
                   episode.object_poses[gripped][0], episode.actions, episode.gripper, static)
 
 
-def recorded_objects(record: dict) -> dict[str, tuple[ReplayObject, np.ndarray]]:
+def recorded_objects(record: dict, leave_out: str | None = None
+                     ) -> dict[str, tuple[ReplayObject, np.ndarray]]:
     """name -> (ReplayObject, start pose [4, 4] object -> base) of every object of a
-    world.json record (make.py: category, seed, optional "scale", start_pose_base)."""
+    world.json record (make.py: category, seed, optional "scale", start_pose_base) but
+    `leave_out` (whose shape is then not built)."""
     return {name: (ReplayObject.from_seed(o["category"], o["seed"], o.get("scale", 1.0)),
                    np.asarray(o["start_pose_base"], float))
-            for name, o in record["objects"].items()}
+            for name, o in record["objects"].items() if name != leave_out}
 
 
 def replay_demo(demo_dir: str | Path) -> ReplayResult:
